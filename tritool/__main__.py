@@ -1,0 +1,3 @@
+from tritool.cli.app import main
+
+main()

@@ -1,0 +1,223 @@
+"""The ingest engine: a Source's units -> shards + part records -> manifest (written last).
+
+Resumable (finished units are skipped), parallel over units (--workers), partitionable (--part K/N
+takes every N-th unit, so N machines share one dataset; `merge_manifests` joins them).
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from tritool.atomic import remove_stale_tmp
+from tritool.data.frame import Frame
+from tritool.data.shards import (
+    DEFAULT_MAX_SHARD_BYTES,
+    MANIFEST,
+    PARTS,
+    ShardWriter,
+    build_manifest,
+    read_part,
+    rig_summary,
+    write_manifest,
+    write_part,
+)
+from tritool.data.sources import BadRecord, Source, Unit
+from tritool.data.validate import frame_problems
+from tritool.errors import TritoolError
+
+
+@dataclass
+class IngestOptions:
+    workers: int = 1
+    part: tuple[int, int] = (1, 1)  # K/N, 1-based K
+    skip_bad: bool = False
+    max_shard_bytes: int = DEFAULT_MAX_SHARD_BYTES
+    val_fraction: float = 0.2
+    val_scenes: list[str] | None = None
+    command: str = field(default_factory=lambda: shlex.join(["tritool", *sys.argv[1:]]))
+
+
+def parse_part(text: str) -> tuple[int, int]:
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise TritoolError(f"--part must look like K/N (e.g. 2/8), got {text!r}") from None
+    if not (n >= 1 and 1 <= k <= n):
+        raise TritoolError(f"--part {text}: need 1 <= K <= N")
+    return k, n
+
+
+def select_part(units: list[Unit], part: tuple[int, int]) -> list[Unit]:
+    k, n = part
+    return [u for i, u in enumerate(units) if i % n == k - 1]
+
+
+def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int) -> dict:
+    """Write one unit's shards and its part record; on failure remove what it wrote and re-raise."""
+    writer = ShardWriter(out_dir, unit.id, max_shard_bytes)
+    scenes: dict[str, dict] = {}
+    skipped: list[dict] = []
+    rig = None
+    last_ts: dict[str, int] = {}
+    try:
+        for item in source.frames(unit):
+            if isinstance(item, BadRecord):
+                if not skip_bad:
+                    raise TritoolError(item.reason, item.where)
+                skipped.append({"where": item.where, "reason": item.reason})
+                continue
+            frame: Frame = item
+            problems = frame_problems(frame)
+            ts_prev = last_ts.get(frame.scene)
+            if ts_prev is not None and frame.timestamp_ns <= ts_prev:
+                problems.append(f"timestamp {frame.timestamp_ns} not after previous frame's {ts_prev}")
+            if not problems:
+                frame_rig = rig_summary(frame)
+                if rig is None:
+                    rig = frame_rig
+                elif [c["name"] for c in frame_rig] != [c["name"] for c in rig]:
+                    problems.append(
+                        f"cameras {[c['name'] for c in frame_rig]} differ from the unit's {[c['name'] for c in rig]}"
+                    )
+            if problems:
+                where = frame.source_ref or f"{unit.id} frame {frame.frame_index}"
+                if not skip_bad:
+                    raise TritoolError("; ".join(problems), where)
+                skipped.append({"where": where, "reason": "; ".join(problems)})
+                continue
+            order = [c["name"] for c in rig]
+            frame.cameras.sort(key=lambda c: order.index(c.name))
+            writer.write(frame)
+            last_ts[frame.scene] = frame.timestamp_ns
+            s = scenes.setdefault(frame.scene, {"name": frame.scene, "frames": 0, "t_start_ns": frame.timestamp_ns})
+            s["frames"] += 1
+            s["t_end_ns"] = frame.timestamp_ns
+        shards = writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    if not shards and not skip_bad:
+        writer.abort()
+        raise TritoolError(f"unit {unit.id} produced no frames", source.path)
+    record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped}
+    write_part(out_dir, record)
+    return record
+
+
+def _ingest_unit_worker(args):
+    return ingest_unit(*args)
+
+
+def ingest(
+    source: Source,
+    out_dir: Path,
+    opts: IngestOptions,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict:
+    """Run the whole ingest; returns the manifest (also written to out_dir/manifest.json)."""
+    out_dir = Path(out_dir)
+    units = source.units()
+    if not units:
+        raise TritoolError(f"found nothing to ingest as {source.format}", source.path)
+    ids = [u.id for u in units]
+    if len(set(ids)) != len(ids):
+        raise TritoolError(f"source yields duplicate unit ids: {ids}", source.path)
+    mine = select_part(units, opts.part)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_tmp(out_dir)
+    created_manifest_dir = not (out_dir / MANIFEST).exists()
+    records: dict[str, dict] = {}
+    todo = []
+    for u in mine:
+        rec = read_part(out_dir, u.id)
+        if rec is not None:
+            records[u.id] = rec
+        else:
+            todo.append(u)
+    done = len(records)
+    if progress:
+        progress("skip", done, len(mine))
+    try:
+        if opts.workers <= 1 or len(todo) <= 1:
+            for u in todo:
+                records[u.id] = ingest_unit(source, u, out_dir, opts.skip_bad, opts.max_shard_bytes)
+                done += 1
+                if progress:
+                    progress(u.id, done, len(mine))
+        else:
+            with ProcessPoolExecutor(max_workers=opts.workers) as pool:
+                futs = {
+                    pool.submit(_ingest_unit_worker, (source, u, out_dir, opts.skip_bad, opts.max_shard_bytes)): u
+                    for u in todo
+                }
+                for fut in as_completed(futs):
+                    records[futs[fut].id] = fut.result()
+                    done += 1
+                    if progress:
+                        progress(futs[fut].id, done, len(mine))
+    except BaseException:
+        # Finished units keep their part records (a rerun resumes); nothing else is left behind.
+        if created_manifest_dir and not records:
+            _remove_if_empty(out_dir)
+        raise
+    parts = [records[u.id] for u in mine]
+    skipped = [s for p in parts for s in p.get("skipped", [])]
+    if not any(p["shards"] for p in parts):
+        raise TritoolError(f"no usable frames ({len(skipped)} skipped)", source.path)
+    manifest = build_manifest(
+        parts,
+        source={**source.describe(), "part": f"{opts.part[0]}/{opts.part[1]}"},
+        command=opts.command,
+        val_fraction=opts.val_fraction,
+        val_scenes=opts.val_scenes,
+        skipped=skipped,
+    )
+    write_manifest(out_dir, manifest)
+    return manifest
+
+
+def _remove_if_empty(d: Path) -> None:
+    parts = d / PARTS
+    if parts.is_dir() and not any(parts.iterdir()):
+        parts.rmdir()
+    if d.is_dir() and not any(d.iterdir()):
+        d.rmdir()
+
+
+def merge_manifests(dirs: list[Path], out_dir: Path, command: str, val_fraction: float = 0.2,
+                    val_scenes: list[str] | None = None) -> dict:
+    """Join manifests of --part runs. Shard paths in the result are relative to `out_dir`."""
+    import os
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    parts, sources = [], []
+    for d in dirs:
+        mpath = Path(d) / MANIFEST
+        if not mpath.exists():
+            raise TritoolError("no manifest.json", d)
+        m = json.loads(mpath.read_text())
+        sources.append(m["source"])
+        rel = os.path.relpath(Path(d).resolve(), out_dir.resolve())
+        for unit in m["units"]:
+            rec = read_part(Path(d), unit, verify=False)
+            if rec is None:
+                raise TritoolError(f"part record for unit {unit} missing or stale", d)
+            for s in rec["shards"]:
+                s["file"] = s["file"] if rel == "." else f"{rel}/{s['file']}"
+            parts.append(rec)
+    seen = set()
+    for p in parts:
+        if p["unit"] in seen:
+            raise TritoolError(f"unit {p['unit']} is in more than one input (overlapping --part runs?)")
+        seen.add(p["unit"])
+    skipped = [s for p in parts for s in p.get("skipped", [])]
+    manifest = build_manifest(parts, {"merged_from": sources}, command, val_fraction, val_scenes, skipped)
+    write_manifest(out_dir, manifest)
+    return manifest

@@ -1,0 +1,50 @@
+"""The Arrow schema of tritool frame shards (format version below; `schemas/` holds the same, tested equal).
+
+One row per multi-camera frame. Matrices are row-major float64 fixed-size lists (16 for 4x4, 9 for 3x3),
+so pyarrow/DuckDB/polars read them without tritool.
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+FORMAT_NAME = "tritool-frames"
+FORMAT_VERSION = 1
+
+MAT4 = pa.list_(pa.float64(), 16)
+MAT3 = pa.list_(pa.float64(), 9)
+
+CAMERA_STRUCT = pa.struct(
+    [
+        pa.field("name", pa.string(), nullable=False),
+        pa.field("timestamp_ns", pa.int64(), nullable=False),
+        pa.field("image", pa.binary(), nullable=False),
+        pa.field("image_format", pa.string(), nullable=False),
+        pa.field("width", pa.int32(), nullable=False),
+        pa.field("height", pa.int32(), nullable=False),
+        pa.field("K", MAT3, nullable=False),
+        pa.field("distortion_model", pa.string(), nullable=False),
+        pa.field("distortion", pa.list_(pa.float64()), nullable=False),
+        pa.field("T_ego_cam", MAT4, nullable=False),
+        pa.field("T_world_ego", MAT4, nullable=True),
+        pa.field("depth", pa.binary(), nullable=True),
+        pa.field("depth_scale", pa.float32(), nullable=False),
+        pa.field("extra_json", pa.string(), nullable=False),
+    ]
+)
+
+FRAME_SCHEMA = pa.schema(
+    [
+        pa.field("scene", pa.string(), nullable=False),
+        pa.field("frame_index", pa.int32(), nullable=False),
+        pa.field("timestamp_ns", pa.int64(), nullable=False),
+        pa.field("T_world_ego", MAT4, nullable=False),
+        pa.field("cameras", pa.list_(pa.field("item", CAMERA_STRUCT, nullable=False)), nullable=False),
+    ],
+    metadata={"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION)},
+)
+
+
+def schema_as_text(schema: pa.Schema = FRAME_SCHEMA) -> str:
+    """Stable text form of a schema, as committed in schemas/frames.arrow-schema.txt."""
+    return schema.to_string(show_field_metadata=True, show_schema_metadata=True) + "\n"

@@ -1,0 +1,418 @@
+"""Frame shards: size-limited Arrow IPC files, one completion record per work unit, a manifest last.
+
+Layout of a shards directory:
+    <unit>-00000.arrow ...   Arrow IPC *file* format, one record batch per frame (random access, mmap)
+    parts/<unit>.json        written atomically once all of a unit's shards are renamed into place
+    manifest.json            written last, from the part records (see schemas/manifest.schema.json)
+
+A unit is the piece of work an adapter can redo on its own (a scene, a log file). A rerun skips every
+unit whose part record exists and whose shards still match their sha256; shards of a unit without a
+part record are overwritten (deterministic names), so a killed ingest never leaves duplicates.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pyarrow as pa
+
+from tritool import __version__
+from tritool.atomic import atomic_path, write_json_atomic
+from tritool.data.frame import CameraImage, Frame
+from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION, FRAME_SCHEMA
+from tritool.errors import TritoolError
+
+MANIFEST = "manifest.json"
+PARTS = "parts"
+DEFAULT_MAX_SHARD_BYTES = 512 * 1024 * 1024
+
+
+def safe_name(unit: str) -> str:
+    """A filesystem-safe, deterministic file stem for a unit id."""
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", unit).strip("._") or "unit"
+    if stem != unit:  # keep distinct units distinct after sanitising
+        stem = f"{stem}_{hashlib.sha1(unit.encode()).hexdigest()[:8]}"
+    return stem
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while b := f.read(chunk):
+            h.update(b)
+    return h.hexdigest()
+
+
+def _mat(a, n: int) -> list[float]:
+    a = np.asarray(a, dtype=np.float64).reshape(-1)
+    if a.size != n:
+        raise ValueError(f"expected {n} values, got {a.size}")
+    return a.tolist()
+
+
+def frame_to_row(frame: Frame) -> dict:
+    return {
+        "scene": frame.scene,
+        "frame_index": int(frame.frame_index),
+        "timestamp_ns": int(frame.timestamp_ns),
+        "T_world_ego": _mat(frame.T_world_ego, 16),
+        "cameras": [
+            {
+                "name": c.name,
+                "timestamp_ns": int(c.timestamp_ns),
+                "image": bytes(c.image_bytes),
+                "image_format": c.image_format,
+                "width": int(c.width),
+                "height": int(c.height),
+                "K": _mat(c.K, 9),
+                "distortion_model": c.distortion_model,
+                "distortion": np.asarray(c.distortion, dtype=np.float64).reshape(-1).tolist(),
+                "T_ego_cam": _mat(c.T_ego_cam, 16),
+                "T_world_ego": None if c.T_world_ego is None else _mat(c.T_world_ego, 16),
+                "depth": c.depth_bytes,
+                "depth_scale": float(c.depth_scale),
+                "extra_json": c.extra_json,
+            }
+            for c in frame.cameras
+        ],
+    }
+
+
+def row_to_frame(row: dict, source_ref: str = "") -> Frame:
+    cams = [
+        CameraImage(
+            name=c["name"],
+            timestamp_ns=c["timestamp_ns"],
+            image_bytes=c["image"],
+            image_format=c["image_format"],
+            width=c["width"],
+            height=c["height"],
+            K=np.asarray(c["K"], dtype=np.float64).reshape(3, 3),
+            T_ego_cam=np.asarray(c["T_ego_cam"], dtype=np.float64).reshape(4, 4),
+            distortion_model=c["distortion_model"],
+            distortion=np.asarray(c["distortion"], dtype=np.float64),
+            T_world_ego=None if c["T_world_ego"] is None else np.asarray(c["T_world_ego"]).reshape(4, 4),
+            depth_bytes=c["depth"],
+            depth_scale=c["depth_scale"],
+            extra_json=c["extra_json"],
+        )
+        for c in row["cameras"]
+    ]
+    return Frame(
+        scene=row["scene"],
+        frame_index=row["frame_index"],
+        timestamp_ns=row["timestamp_ns"],
+        T_world_ego=np.asarray(row["T_world_ego"], dtype=np.float64).reshape(4, 4),
+        cameras=cams,
+        source_ref=source_ref,
+    )
+
+
+class ShardWriter:
+    """Writes one unit's frames into size-limited shards `<stem>-NNNNN.arrow` (temp name + rename)."""
+
+    def __init__(self, out_dir: Path, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES):
+        self.out_dir = Path(out_dir)
+        self.stem = safe_name(unit)
+        self.max_bytes = max_bytes
+        self.shards: list[dict] = []
+        self._index = 0
+        self._sink = self._writer = self._ctx = self._tmp = None
+        self._rows = 0
+        self._bytes = 0
+        self._scenes: list[str] = []
+
+    def _open(self):
+        path = self.out_dir / f"{self.stem}-{self._index:05d}.arrow"
+        self._ctx = atomic_path(path)
+        self._tmp = self._ctx.__enter__()
+        self._path = path
+        self._sink = pa.OSFile(str(self._tmp), "wb")
+        self._writer = pa.ipc.new_file(self._sink, FRAME_SCHEMA)
+        self._rows = self._bytes = 0
+        self._scenes = []
+
+    def write(self, frame: Frame) -> None:
+        if self._writer is None:
+            self._open()
+        batch = pa.RecordBatch.from_pylist([frame_to_row(frame)], schema=FRAME_SCHEMA)
+        self._writer.write_batch(batch)
+        self._rows += 1
+        self._bytes += batch.nbytes
+        if not self._scenes or self._scenes[-1] != frame.scene:
+            if frame.scene not in self._scenes:
+                self._scenes.append(frame.scene)
+        if self._bytes >= self.max_bytes:
+            self._close_current()
+
+    def _close_current(self):
+        if self._writer is None:
+            return
+        self._writer.close()
+        self._sink.close()
+        size = self._tmp.stat().st_size
+        digest = sha256_file(self._tmp)
+        self._ctx.__exit__(None, None, None)  # rename into place
+        self.shards.append(
+            {"file": self._path.name, "rows": self._rows, "bytes": size, "sha256": digest, "scenes": self._scenes}
+        )
+        self._writer = self._sink = self._ctx = None
+        self._index += 1
+
+    def close(self) -> list[dict]:
+        self._close_current()
+        return self.shards
+
+    def abort(self) -> None:
+        """Drop the shard being written and every shard this writer already renamed."""
+        if self._writer is not None:
+            try:
+                self._writer.close()
+                self._sink.close()
+            except Exception:
+                pass
+            self._ctx.__exit__(RuntimeError, None, None)
+            self._writer = None
+        for s in self.shards:
+            (self.out_dir / s["file"]).unlink(missing_ok=True)
+        self.shards = []
+
+
+# ---------------------------------------------------------------------------------------------- parts
+
+
+def part_path(out_dir: Path, unit: str) -> Path:
+    return Path(out_dir) / PARTS / f"{safe_name(unit)}.json"
+
+
+def read_part(out_dir: Path, unit: str, verify: bool = True) -> dict | None:
+    """The completion record of a unit, or None if it is missing or its shards no longer match."""
+    p = part_path(out_dir, unit)
+    if not p.exists():
+        return None
+    try:
+        rec = json.loads(p.read_text())
+    except json.JSONDecodeError:
+        return None
+    for s in rec.get("shards", []):
+        f = Path(out_dir) / s["file"]
+        if not f.exists() or f.stat().st_size != s["bytes"] or (verify and sha256_file(f) != s["sha256"]):
+            return None
+    return rec
+
+
+def write_part(out_dir: Path, record: dict) -> None:
+    write_json_atomic(part_path(out_dir, record["unit"]), record)
+
+
+# ------------------------------------------------------------------------------------------- manifest
+
+
+def assign_splits(scenes: list[str], val_fraction: float, val_scenes: list[str] | None) -> dict[str, str]:
+    """Scene -> "train" | "val". Explicit `val_scenes` win; otherwise a stable hash order picks
+    ceil(val_fraction * n) scenes (at least one when there are two or more), the same on every machine."""
+    if val_scenes:
+        unknown = sorted(set(val_scenes) - set(scenes))
+        if unknown:
+            raise TritoolError(f"--val-scenes names unknown scene(s) {unknown}; scenes are {sorted(scenes)}")
+        return {s: ("val" if s in val_scenes else "train") for s in scenes}
+    n_val = 0
+    if len(scenes) >= 2 and val_fraction > 0:
+        n_val = min(len(scenes) - 1, max(1, math.ceil(val_fraction * len(scenes))))
+    order = sorted(scenes, key=lambda s: hashlib.sha1(s.encode()).hexdigest())
+    val = set(order[:n_val])
+    return {s: ("val" if s in val else "train") for s in scenes}
+
+
+def rig_order_key(cam: dict) -> tuple:
+    """Front-facing first: by |azimuth| of the optical axis in the ego frame (1 degree bins)."""
+    T = np.asarray(cam["T_ego_cam"]).reshape(4, 4)
+    axis = T[:3, 2]
+    az = abs(math.degrees(math.atan2(axis[1], axis[0])))
+    return (round(az), cam.get("source_order", 0))
+
+
+def rig_summary(frame: Frame) -> list[dict]:
+    """Per-camera calibration summary of one frame, in the rig's stable order."""
+    out = []
+    for i, c in enumerate(frame.cameras):
+        axis = np.asarray(c.T_ego_cam)[:3, 2]
+        out.append(
+            {
+                "name": c.name,
+                "width": int(c.width),
+                "height": int(c.height),
+                "K": np.asarray(c.K).reshape(-1).tolist(),
+                "T_ego_cam": np.asarray(c.T_ego_cam).reshape(-1).tolist(),
+                "distortion_model": c.distortion_model,
+                "facing": "front" if axis[0] > 0 else "rear",
+                "source_order": i,
+            }
+        )
+    out.sort(key=rig_order_key)
+    for c in out:
+        c.pop("source_order")
+    return out
+
+
+def build_manifest(
+    parts: list[dict],
+    source: dict,
+    command: str,
+    val_fraction: float = 0.2,
+    val_scenes: list[str] | None = None,
+    skipped: list[dict] | None = None,
+) -> dict:
+    parts = sorted(parts, key=lambda p: p["unit"])
+    scenes: dict[str, dict] = {}
+    rig = None
+    for p in parts:
+        for s in p["scenes"]:
+            if s["name"] in scenes:
+                raise TritoolError(f"scene {s['name']!r} appears in two units ({p['unit']})")
+            scenes[s["name"]] = dict(s)
+        if p.get("rig"):
+            names = [c["name"] for c in p["rig"]]
+            if rig is None:
+                rig = p["rig"]
+            elif [c["name"] for c in rig] != names:
+                raise TritoolError(f"unit {p['unit']} has cameras {names}, others have {[c['name'] for c in rig]}")
+    split = assign_splits(sorted(scenes), val_fraction, val_scenes)
+    for name, s in scenes.items():
+        s["split"] = split[name]
+    shards = [s for p in parts for s in p["shards"]]
+    return {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "tritool_version": __version__,
+        "command": command,
+        "source": source,
+        "rig": rig or [],
+        "scenes": [scenes[k] for k in sorted(scenes)],
+        "splits": {
+            "train": sorted(k for k, v in split.items() if v == "train"),
+            "val": sorted(k for k, v in split.items() if v == "val"),
+            "val_fraction": val_fraction,
+            "val_scenes_given": sorted(val_scenes) if val_scenes else None,
+        },
+        "units": [p["unit"] for p in parts],
+        "shards": shards,
+        "totals": {
+            "frames": sum(s["rows"] for s in shards),
+            "shards": len(shards),
+            "bytes": sum(s["bytes"] for s in shards),
+        },
+        "skipped": skipped or [],
+    }
+
+
+def write_manifest(out_dir: Path, manifest: dict) -> Path:
+    p = Path(out_dir) / MANIFEST
+    write_json_atomic(p, manifest)
+    return p
+
+
+def manifest_hash(root: Path) -> str:
+    return sha256_file(Path(root) / MANIFEST)
+
+
+# --------------------------------------------------------------------------------------------- reader
+
+
+@dataclass(frozen=True)
+class RowRef:
+    """Where one frame lives: shard index in the manifest, batch (= row) within that shard."""
+
+    shard: int
+    batch: int
+    scene: str
+    frame_index: int
+
+
+class ShardSet:
+    """Streaming, memory-mapped access to a shards directory (no whole-shard loads)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        mpath = self.root / MANIFEST
+        if not self.root.is_dir():
+            raise TritoolError("not a directory", self.root)
+        if not mpath.exists():
+            raise TritoolError("no manifest.json (not a tritool shards directory, or ingest did not finish)", self.root)
+        try:
+            self.manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as e:
+            raise TritoolError(f"manifest is not valid JSON ({e})", mpath) from None
+        if self.manifest.get("format") != FORMAT_NAME:
+            raise TritoolError(f"not a {FORMAT_NAME} manifest", mpath)
+        if self.manifest.get("format_version") != FORMAT_VERSION:
+            raise TritoolError(
+                f"format version {self.manifest.get('format_version')} (this tritool reads {FORMAT_VERSION})", mpath
+            )
+        self._readers: dict[int, pa.ipc.RecordBatchFileReader] = {}
+        self._index: list[RowRef] | None = None
+
+    # manifest views
+    @property
+    def rig(self) -> list[dict]:
+        return self.manifest["rig"]
+
+    @property
+    def camera_names(self) -> list[str]:
+        return [c["name"] for c in self.rig]
+
+    def scenes(self, split: str | None = None) -> list[str]:
+        return [s["name"] for s in self.manifest["scenes"] if split in (None, "all") or s["split"] == split]
+
+    def shard_path(self, i: int) -> Path:
+        return self.root / self.manifest["shards"][i]["file"]
+
+    def _reader(self, i: int) -> pa.ipc.RecordBatchFileReader:
+        if i not in self._readers:
+            p = self.shard_path(i)
+            if not p.exists():
+                raise TritoolError("shard listed in manifest is missing", p)
+            try:
+                self._readers[i] = pa.ipc.open_file(pa.memory_map(str(p), "r"))
+            except (pa.ArrowInvalid, OSError) as e:
+                raise TritoolError(f"cannot open shard ({e})", p) from None
+        return self._readers[i]
+
+    def index(self) -> list[RowRef]:
+        """Every row's location, reading only the small columns."""
+        if self._index is None:
+            refs = []
+            for i in range(len(self.manifest["shards"])):
+                r = self._reader(i)
+                for b in range(r.num_record_batches):
+                    batch = r.get_batch(b).select(["scene", "frame_index"])
+                    for scene, fi in zip(batch.column(0).to_pylist(), batch.column(1).to_pylist()):
+                        refs.append(RowRef(i, b, scene, fi))
+            self._index = refs
+        return self._index
+
+    def refs(self, split: str | None = None, scenes: list[str] | None = None) -> list[RowRef]:
+        keep = set(scenes) if scenes is not None else set(self.scenes(split))
+        return [r for r in self.index() if r.scene in keep]
+
+    def read_row(self, ref: RowRef) -> dict:
+        return self._reader(ref.shard).get_batch(ref.batch).to_pylist()[0]
+
+    def read_frame(self, ref: RowRef) -> Frame:
+        return row_to_frame(self.read_row(ref), source_ref=f"{self.shard_path(ref.shard)}#row{ref.batch}")
+
+    def iter_frames(self, split: str | None = None, scenes: list[str] | None = None) -> Iterator[Frame]:
+        for ref in self.refs(split, scenes):
+            yield self.read_frame(ref)
+
+    def __getstate__(self):  # DataLoader workers reopen their own memory maps
+        d = dict(self.__dict__)
+        d["_readers"] = {}
+        return d

@@ -1,0 +1,54 @@
+"""The one interface every source adapter implements.
+
+An adapter splits its input into independent `Unit`s (a scene, a log file) and yields `Frame`s for a
+unit, already in tritool conventions (SPEC §1: ego x fwd/y left/z up, OpenCV cameras, T_ego_cam,
+T_world_ego, int64 ns). A record it cannot use but can step over is yielded as a `BadRecord`; the
+ingest engine fails on it, or counts and reports it under --skip-bad. Anything fatal raises TritoolError.
+Adapters must be picklable (ingest --workers sends them to other processes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ClassVar, Iterator
+
+from tritool.data.frame import Frame
+
+
+@dataclass(frozen=True)
+class Unit:
+    id: str  # deterministic, unique within the source; names the shard files
+    scenes: tuple[str, ...] = ()
+    files: tuple[str, ...] = ()  # source files this unit reads (bytes counted by benchmarks)
+    info: dict = field(default_factory=dict, compare=False, hash=False)
+
+
+@dataclass
+class BadRecord:
+    where: str
+    reason: str
+
+
+class Source:
+    format: ClassVar[str] = "?"
+
+    def __init__(self, path: Path, **options):
+        self.path = Path(path)
+        self.options = options
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        """True when `path` looks like this layout (cheap: file names, magic bytes)."""
+        raise NotImplementedError
+
+    def units(self) -> list[Unit]:
+        """Independent pieces of work, sorted deterministically."""
+        raise NotImplementedError
+
+    def frames(self, unit: Unit) -> Iterator[Frame | BadRecord]:
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        """What goes in the manifest's `source` entry."""
+        return {"format": self.format, "path": str(self.path)}

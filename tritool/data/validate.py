@@ -1,0 +1,62 @@
+"""Checks on frames: the cheap ones run at ingest on every frame, the full ones in `inspect --validate`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tritool.data.frame import DISTORTION_MODELS, Frame
+from tritool.data.images import check_encoded, decode_rgb
+from tritool.geometry.se3 import rotation_error
+
+
+def _pose_problem(T, what: str) -> str | None:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        return f"{what} has shape {T.shape}, expected (4, 4)"
+    if not np.isfinite(T).all():
+        return f"{what} has NaN/inf values"
+    err = rotation_error(T[:3, :3])
+    if err > 1e-4:
+        return f"{what} rotation is not orthonormal (error {err:.2g})"
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        return f"{what} last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
+    return None
+
+
+def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
+    """Every problem found in one frame, as short sentences naming the camera."""
+    out = []
+    if p := _pose_problem(frame.T_world_ego, "T_world_ego"):
+        out.append(p)
+    if not frame.cameras:
+        out.append("frame has no cameras")
+    names = [c.name for c in frame.cameras]
+    if len(set(names)) != len(names):
+        out.append(f"duplicate camera names {names}")
+    for c in frame.cameras:
+        where = f"camera {c.name}"
+        if p := _pose_problem(c.T_ego_cam, f"{where} T_ego_cam"):
+            out.append(p)
+        if c.T_world_ego is not None and (p := _pose_problem(c.T_world_ego, f"{where} T_world_ego")):
+            out.append(p)
+        K = np.asarray(c.K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.isfinite(K).all():
+            out.append(f"{where} K is not a finite 3x3 matrix")
+        elif K[0, 0] <= 0 or K[1, 1] <= 0:
+            out.append(f"{where} focal lengths must be positive (fx={K[0, 0]}, fy={K[1, 1]})")
+        if c.width <= 0 or c.height <= 0:
+            out.append(f"{where} has size {c.width}x{c.height}")
+        if c.distortion_model not in DISTORTION_MODELS:
+            out.append(f"{where} unknown distortion model {c.distortion_model!r}")
+        if not np.isfinite(np.asarray(c.distortion, dtype=np.float64)).all():
+            out.append(f"{where} distortion has NaN/inf")
+        try:
+            if full_decode:
+                img = decode_rgb(c.image_bytes, c.image_format, where, c.width, c.height)
+                if img.shape[:2] != (c.height, c.width):
+                    out.append(f"{where} decodes to {img.shape[1]}x{img.shape[0]}, calibration says {c.width}x{c.height}")
+            else:
+                check_encoded(c.image_bytes, c.image_format, where, c.width, c.height)
+        except Exception as e:  # TritoolError carries the message
+            out.append(str(getattr(e, "message", e)))
+    return out

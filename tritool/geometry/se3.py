@@ -1,0 +1,134 @@
+"""SE(3) transforms and quaternions (numpy, float64).
+
+Every quaternion argument names its order: `q_wxyz` (nuScenes, Hamilton, scalar first) or
+`q_xyzw` (ROS, Foxglove, scipy). Transforms are 4x4 homogeneous matrices; `T_a_b @ p_b = p_a`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def quat_wxyz_to_R(q_wxyz) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), normalised here, -> rotation matrix (3, 3)."""
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"quaternion {q.tolist()} is not a finite non-zero quaternion")
+    w, x, y, z = q / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_xyzw_to_R(q_xyzw) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) -> rotation matrix (3, 3)."""
+    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64)
+    return quat_wxyz_to_R([w, x, y, z])
+
+
+def R_to_quat_wxyz(R) -> np.ndarray:
+    """Rotation matrix (3, 3) -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def R_to_quat_xyzw(R) -> np.ndarray:
+    w, x, y, z = R_to_quat_wxyz(R)
+    return np.array([x, y, z, w])
+
+
+def make_T(R, t) -> np.ndarray:
+    """Rotation (3, 3) and translation (3,) -> T (4, 4)."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R, dtype=np.float64)
+    T[:3, 3] = np.asarray(t, dtype=np.float64)
+    return T
+
+
+def T_from_quat_wxyz(q_wxyz, t) -> np.ndarray:
+    return make_T(quat_wxyz_to_R(q_wxyz), t)
+
+
+def T_from_quat_xyzw(q_xyzw, t) -> np.ndarray:
+    return make_T(quat_xyzw_to_R(q_xyzw), t)
+
+
+def invert_T(T) -> np.ndarray:
+    """Inverse of a rigid transform (..., 4, 4) using R^T, -R^T t (exact for rotations)."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -(Rt @ t[..., None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def transform_points(T_a_b, p_b):
+    """Points (..., 3) in frame b -> frame a. Works on numpy arrays and torch tensors."""
+    return (p_b[..., None, :] * T_a_b[..., :3, :3]).sum(-1) + T_a_b[..., :3, 3]
+
+
+def rotation_error(R) -> float:
+    """max |R^T R - I| and |det R - 1|: 0 for a proper rotation."""
+    R = np.asarray(R, dtype=np.float64)
+    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0)))
+
+
+def is_rigid(T, tol: float = 1e-5) -> bool:
+    T = np.asarray(T, dtype=np.float64)
+    return (
+        T.shape == (4, 4)
+        and bool(np.isfinite(T).all())
+        and rotation_error(T[:3, :3]) < tol
+        and np.allclose(T[3], [0, 0, 0, 1], atol=tol)
+    )
+
+
+def quat_slerp_wxyz(q0, q1, alpha: float) -> np.ndarray:
+    """Spherical interpolation between unit quaternions (w, x, y, z); alpha in [0, 1]."""
+    q0 = np.asarray(q0, dtype=np.float64) / np.linalg.norm(q0)
+    q1 = np.asarray(q1, dtype=np.float64) / np.linalg.norm(q1)
+    dot = float(np.dot(q0, q1))
+    if dot < 0:  # take the short way round
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + alpha * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(dot)
+    return (np.sin((1 - alpha) * theta) * q0 + np.sin(alpha * theta) * q1) / np.sin(theta)
+
+
+def interpolate_T(T0, T1, alpha: float) -> np.ndarray:
+    """Rigid interpolation: slerp on rotation, linear on translation."""
+    q = quat_slerp_wxyz(R_to_quat_wxyz(T0[:3, :3]), R_to_quat_wxyz(T1[:3, :3]), alpha)
+    t = (1 - alpha) * np.asarray(T0)[:3, 3] + alpha * np.asarray(T1)[:3, 3]
+    return T_from_quat_wxyz(q, t)
+
+
+def yaw_of(T) -> float:
+    """Heading (rad, about +z) of a frame's x axis, from its rotation."""
+    T = np.asarray(T)
+    return float(np.arctan2(T[1, 0], T[0, 0]))
