@@ -38,6 +38,7 @@ class CameraImage:
     depth_bytes: bytes | None = None
     depth_scale: float = 0.0
     extra_json: str = "{}"  # source metadata we keep but do not interpret (e.g. rolling shutter)
+    source_ref: str = ""  # file this image came from, for error messages (not stored in shards)
 
 
 @dataclass

@@ -45,6 +45,26 @@ FRAME_SCHEMA = pa.schema(
 )
 
 
-def schema_as_text(schema: pa.Schema = FRAME_SCHEMA) -> str:
-    """Stable text form of a schema, as committed in schemas/frames.arrow-schema.txt."""
-    return schema.to_string(show_field_metadata=True, show_schema_metadata=True) + "\n"
+def _field_json(f: pa.Field) -> dict:
+    t = f.type
+    d: dict = {"name": f.name, "nullable": f.nullable}
+    if pa.types.is_struct(t):
+        d["type"] = "struct"
+        d["fields"] = [_field_json(t.field(i)) for i in range(t.num_fields)]
+    elif pa.types.is_fixed_size_list(t):
+        d["type"] = f"fixed_size_list[{t.list_size}]"
+        d["item"] = _field_json(t.value_field)
+    elif pa.types.is_list(t):
+        d["type"] = "list"
+        d["item"] = _field_json(t.value_field)
+    else:
+        d["type"] = str(t)
+    return d
+
+
+def schema_as_json(schema: pa.Schema = FRAME_SCHEMA) -> dict:
+    """Readable, complete form of the schema, as committed in schemas/frames.schema.json."""
+    return {
+        "metadata": {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()},
+        "fields": [_field_json(f) for f in schema],
+    }

@@ -6,6 +6,7 @@ import numpy as np
 
 from tritool.data.frame import DISTORTION_MODELS, Frame
 from tritool.data.images import check_encoded, decode_rgb
+from tritool.errors import TritoolError
 from tritool.geometry.se3 import rotation_error
 
 
@@ -34,7 +35,7 @@ def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
     if len(set(names)) != len(names):
         out.append(f"duplicate camera names {names}")
     for c in frame.cameras:
-        where = f"camera {c.name}"
+        where = f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "")
         if p := _pose_problem(c.T_ego_cam, f"{where} T_ego_cam"):
             out.append(p)
         if c.T_world_ego is not None and (p := _pose_problem(c.T_world_ego, f"{where} T_world_ego")):
@@ -57,6 +58,6 @@ def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
                     out.append(f"{where} decodes to {img.shape[1]}x{img.shape[0]}, calibration says {c.width}x{c.height}")
             else:
                 check_encoded(c.image_bytes, c.image_format, where, c.width, c.height)
-        except Exception as e:  # TritoolError carries the message
-            out.append(str(getattr(e, "message", e)))
+        except TritoolError as e:
+            out.append(e.one_line())
     return out

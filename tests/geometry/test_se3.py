@@ -1,0 +1,58 @@
+import math
+
+import numpy as np
+import pytest
+
+from tritool.geometry import se3
+
+
+def test_quaternion_orders_for_90deg_yaw():
+    # 90 degrees about +z: w = cos(45°), z = sin(45°). Rotates +x onto +y.
+    c = math.sqrt(0.5)
+    R_expected = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    np.testing.assert_allclose(se3.quat_wxyz_to_R([c, 0, 0, c]), R_expected, atol=1e-12)
+    np.testing.assert_allclose(se3.quat_xyzw_to_R([0, 0, c, c]), R_expected, atol=1e-12)
+    # Reading a w,x,y,z quaternion as x,y,z,w gives a different rotation (the bug this order naming prevents).
+    assert not np.allclose(se3.quat_xyzw_to_R([c, 0, 0, c]), R_expected)
+
+
+def test_quaternion_about_x_and_round_trip():
+    # 180 degrees about +x: (w,x,y,z) = (0,1,0,0): y -> -y, z -> -z.
+    np.testing.assert_allclose(se3.quat_wxyz_to_R([0, 1, 0, 0]), np.diag([1.0, -1, -1]), atol=1e-12)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        q = q if q[0] >= 0 else -q
+        np.testing.assert_allclose(se3.R_to_quat_wxyz(se3.quat_wxyz_to_R(q)), q, atol=1e-10)
+        np.testing.assert_allclose(se3.R_to_quat_xyzw(se3.quat_wxyz_to_R(q)), [q[1], q[2], q[3], q[0]], atol=1e-10)
+
+
+def test_transform_compose_invert_hand_case():
+    # Camera 2 m ahead of ego and yawed 90° left: its x axis is ego +y.
+    T_ego_cam = se3.make_T(se3.quat_wxyz_to_R([math.sqrt(0.5), 0, 0, math.sqrt(0.5)]), [2.0, 0, 1.0])
+    p_cam = np.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(se3.transform_points(T_ego_cam, p_cam), [2.0, 1.0, 1.0], atol=1e-12)
+    T_cam_ego = se3.invert_T(T_ego_cam)
+    np.testing.assert_allclose(se3.transform_points(T_cam_ego, np.array([2.0, 1.0, 1.0])), p_cam, atol=1e-12)
+    np.testing.assert_allclose(T_cam_ego @ T_ego_cam, np.eye(4), atol=1e-12)
+
+
+def test_rigidity_checks():
+    assert se3.is_rigid(np.eye(4))
+    bad = np.eye(4)
+    bad[0, 0] = 2
+    assert not se3.is_rigid(bad)
+    nan = np.eye(4)
+    nan[0, 3] = np.nan
+    assert not se3.is_rigid(nan)
+    with pytest.raises(ValueError):
+        se3.quat_wxyz_to_R([0, 0, 0, 0])
+
+
+def test_interpolation_halfway_yaw():
+    T0 = np.eye(4)
+    T1 = se3.make_T(se3.quat_wxyz_to_R([math.sqrt(0.5), 0, 0, math.sqrt(0.5)]), [10, 0, 0])
+    T = se3.interpolate_T(T0, T1, 0.5)
+    assert se3.yaw_of(T) == pytest.approx(math.pi / 4)
+    np.testing.assert_allclose(T[:3, 3], [5, 0, 0])

@@ -1,0 +1,92 @@
+"""`tritool ingest` and `tritool merge-manifests`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from tritool.cli.common import console, progress, split_list, user_errors
+
+
+def ingest_cmd(
+    source: Path = typer.Argument(..., help="Source folder or file (nuScenes root, MCAP file/folder, Waymo folder)."),
+    format: str = typer.Option("auto", "--format", "-f", help="auto | nuscenes | mcap | waymo-v1 | waymo-v2"),
+    out: Path = typer.Option(..., "--out", "-o", help="Shards directory to create or resume."),
+    workers: int = typer.Option(1, help="Units (scenes/files) ingested in parallel processes."),
+    part: str = typer.Option("1/1", help="K/N: ingest only the K-th of N disjoint slices (one per machine)."),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip unusable frames, count and report them."),
+    scenes: Optional[str] = typer.Option(None, help="Comma-separated scene names to ingest (default all)."),
+    cameras: Optional[str] = typer.Option(None, help="Comma-separated camera names to keep (default all)."),
+    sweeps: bool = typer.Option(False, help="nuScenes: also use non-keyframe images (grouped by time)."),
+    version: Optional[str] = typer.Option(None, help="nuScenes: version folder (default: the only one)."),
+    val_scenes: Optional[str] = typer.Option(None, help="Comma-separated scenes for the held-out split."),
+    val_fraction: float = typer.Option(0.2, help="Fraction of scenes held out when --val-scenes is not given."),
+    max_shard_mb: float = typer.Option(512.0, help="Shard size limit (MB)."),
+    camera_map: Optional[str] = typer.Option(None, help="MCAP: topic=NAME,... to override camera naming."),
+    vehicle_frame: Optional[str] = typer.Option(None, help="MCAP: vehicle frame id (default base_link)."),
+    tolerance_ms: Optional[float] = typer.Option(None, help="MCAP: max spread of camera stamps in one frame."),
+):
+    """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
+    from tritool.data.ingest import IngestOptions, ingest, parse_part
+    from tritool.data.sources import open_source
+
+    with user_errors():
+        options = {"scenes": split_list(scenes), "cameras": split_list(cameras)}
+        if sweeps:
+            options["sweeps"] = True
+        if version:
+            options["version"] = version
+        if camera_map:
+            options["camera_map"] = dict(kv.split("=", 1) for kv in split_list(camera_map))
+        if vehicle_frame:
+            options["vehicle_frame"] = vehicle_frame
+        if tolerance_ms is not None:
+            options["tolerance_ms"] = tolerance_ms
+        src = open_source(source, format, **{k: v for k, v in options.items() if v is not None})
+        if format == "auto":
+            console.print(f"detected layout: [bold]{src.format}[/] ({source})")
+        opts = IngestOptions(
+            workers=workers,
+            part=parse_part(part),
+            skip_bad=skip_bad,
+            max_shard_bytes=int(max_shard_mb * 1024 * 1024),
+            val_fraction=val_fraction,
+            val_scenes=split_list(val_scenes),
+        )
+        with progress() as bar:
+            task = bar.add_task("ingest", total=None, info="")
+
+            def report(unit: str, done: int, total: int):
+                bar.update(task, completed=done, total=total, info="" if unit == "skip" else unit)
+                if unit == "skip" and done:
+                    console.print(f"resuming: {done} of {total} units already done")
+
+            manifest = ingest(src, out, opts, report)
+        t = manifest["totals"]
+        console.print(
+            f"wrote {t['frames']} frames in {t['shards']} shards ({t['bytes'] / 1e6:.1f} MB), "
+            f"{len(manifest['scenes'])} scenes, cameras {[c['name'] for c in manifest['rig']]} -> {out}"
+        )
+        if manifest["skipped"]:
+            console.print(f"[yellow]skipped {len(manifest['skipped'])} bad records[/] (listed in manifest.json):")
+            for s in manifest["skipped"][:10]:
+                console.print(f"  {s['where']}: {s['reason']}", highlight=False)
+
+
+def merge_cmd(
+    dirs: list[Path] = typer.Argument(..., help="Shards directories made with --part K/N."),
+    out: Path = typer.Option(..., "--out", "-o", help="Where the merged manifest goes."),
+    val_scenes: Optional[str] = typer.Option(None),
+    val_fraction: float = typer.Option(0.2),
+):
+    """Join the manifests of --part runs into one dataset (shards stay where they are)."""
+    import shlex
+    import sys
+
+    from tritool.data.ingest import merge_manifests
+
+    with user_errors():
+        m = merge_manifests(dirs, out, shlex.join(["tritool", *sys.argv[1:]]), val_fraction, split_list(val_scenes))
+        console.print(f"merged {len(dirs)} manifests: {m['totals']['frames']} frames, {len(m['scenes'])} scenes -> {out}")

@@ -1,0 +1,269 @@
+"""nuScenes layout: `<root>/<version>/*.json` tables + `<root>/samples/CAM_*/` (and `sweeps/`).
+
+Joins sample_data -> calibrated_sensor -> sensor (channel, modality) and sample_data -> ego_pose; does not
+require `log`, `map`, `prev`/`next` or `sample_data.channel` (absent from trimmed tables).
+nuScenes conventions: calibrated_sensor is ego<-sensor with quaternion **w, x, y, z**; ego_pose is
+world<-ego, w, x, y, z; cameras are already OpenCV and images undistorted; timestamps are µs.
+One unit per scene. Keyframes by default (one frame per `sample`); with sweeps=True every camera
+image is used, grouped around the anchor camera's timestamps within `sweep_tolerance_ms`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from tritool.data.frame import CameraImage, Frame
+from tritool.data.images import sniff_format
+from tritool.data.sources.base import BadRecord, Source, Unit
+from tritool.errors import TritoolError
+from tritool.geometry.se3 import T_from_quat_wxyz
+
+REQUIRED_TABLES = ("sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose")
+FORMATS = {"jpg": "jpeg", "jpeg": "jpeg", "png": "png"}
+
+
+def find_version_dir(root: Path, version: str | None = None) -> Path:
+    if version:
+        d = root / version
+        if not (d / "sample_data.json").exists():
+            raise TritoolError(f"no sample_data.json in version folder {version!r}", d)
+        return d
+    found = sorted(p.parent for p in root.glob("*/sample_data.json"))
+    if not found:
+        raise TritoolError("no nuScenes version folder (*/sample_data.json) found", root)
+    if len(found) > 1:
+        raise TritoolError(f"several version folders {[p.name for p in found]}; pass --version", root)
+    return found[0]
+
+
+class NuScenesSource(Source):
+    format = "nuscenes"
+
+    def __init__(self, path: Path, version: str | None = None, sweeps: bool = False,
+                 scenes: list[str] | None = None, cameras: list[str] | None = None,
+                 sweep_tolerance_ms: float = 50.0, anchor_camera: str = "CAM_FRONT", **_):
+        super().__init__(path)
+        self.version_dir = find_version_dir(self.path, version)
+        self.sweeps = sweeps
+        self.scene_filter = list(scenes) if scenes else None
+        self.camera_filter = list(cameras) if cameras else None
+        self.sweep_tolerance_ns = int(sweep_tolerance_ms * 1e6)
+        self.anchor_camera = anchor_camera
+        self._t = None
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        path = Path(path)
+        return path.is_dir() and any(path.glob("*/sample_data.json"))
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_t"] = None  # tables are re-read in each worker, not pickled
+        d.pop("_pose_by_ts", None)
+        return d
+
+    # ---------------------------------------------------------------------------------------- tables
+    def _table(self, name: str, required: bool = True) -> list[dict]:
+        p = self.version_dir / f"{name}.json"
+        if not p.exists():
+            if required:
+                raise TritoolError(f"missing nuScenes table {name}.json", self.version_dir)
+            return []
+        try:
+            rows = json.loads(p.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise TritoolError(f"not valid JSON ({e})", p) from None
+        if not isinstance(rows, list):
+            raise TritoolError("expected a JSON list of records", p)
+        return rows
+
+    @property
+    def t(self) -> dict:
+        if self._t is None:
+            t = {name: {r["token"]: r for r in self._table(name)} for name in REQUIRED_TABLES}
+            t["scene"] = {r["token"]: r for r in self._table("scene", required=False)}
+            self._t = t
+        return self._t
+
+    def _scene_name(self, scene_token: str) -> str:
+        rec = self.t["scene"].get(scene_token)
+        return rec["name"] if rec and rec.get("name") else scene_token
+
+    def _camera_sample_data(self) -> dict[str, list[dict]]:
+        """scene name -> camera sample_data records (with channel resolved), sorted by timestamp."""
+        t = self.t
+        by_scene = defaultdict(list)
+        for sd in t["sample_data"].values():
+            cs = t["calibrated_sensor"].get(sd.get("calibrated_sensor_token"))
+            channel = sd.get("channel")
+            if cs is not None:
+                sensor = t["sensor"].get(cs.get("sensor_token"), {})
+                channel = channel or sensor.get("channel")
+                modality = sensor.get("modality", "camera" if str(channel).startswith("CAM") else "")
+                if modality != "camera":
+                    continue
+            elif not (channel or "").startswith("CAM") and "/CAM_" not in sd.get("filename", ""):
+                continue
+            if channel is None:  # calibration missing and no channel: take it from the file path
+                channel = Path(sd.get("filename", "")).parent.name
+            if self.camera_filter and channel not in self.camera_filter:
+                continue
+            if not self.sweeps and not sd.get("is_key_frame", False):
+                continue
+            sample = t["sample"].get(sd.get("sample_token"))
+            if sample is None:
+                continue
+            by_scene[self._scene_name(sample["scene_token"])].append({**sd, "_channel": channel})
+        for v in by_scene.values():
+            v.sort(key=lambda r: (r["timestamp"], r["_channel"]))
+        return by_scene
+
+    # ------------------------------------------------------------------------------------ interface
+    def units(self) -> list[Unit]:
+        by_scene = self._camera_sample_data()
+        names = sorted(by_scene)
+        if self.scene_filter:
+            unknown = sorted(set(self.scene_filter) - set(names))
+            if unknown:
+                raise TritoolError(f"unknown scene(s) {unknown}; this source has {names}", self.version_dir)
+            names = [n for n in names if n in self.scene_filter]
+        return [
+            Unit(id=n, scenes=(n,), files=tuple(str(self.path / r["filename"]) for r in by_scene[n]))
+            for n in names
+        ]
+
+    def describe(self) -> dict:
+        return {
+            "format": self.format,
+            "path": str(self.path),
+            "version": self.version_dir.name,
+            "mode": "sweeps" if self.sweeps else "keyframes",
+        }
+
+    def frames(self, unit: Unit) -> Iterator[Frame | BadRecord]:
+        records = self._camera_sample_data()[unit.id]
+        groups = self._group_sweeps(records) if self.sweeps else self._group_keyframes(records)
+        for index, (ts_us, sample_token, members) in enumerate(groups):
+            yield from self._frame(unit.id, index, ts_us, sample_token, members)
+
+    # ------------------------------------------------------------------------------------- grouping
+    def _group_keyframes(self, records):
+        by_sample = defaultdict(list)
+        for r in records:
+            by_sample[r["sample_token"]].append(r)
+        groups = []
+        for tok, members in by_sample.items():
+            ts = self.t["sample"][tok]["timestamp"]
+            groups.append((ts, tok, sorted(members, key=lambda r: r["_channel"])))
+        return sorted(groups, key=lambda g: g[0])
+
+    def _group_sweeps(self, records):
+        by_channel = defaultdict(list)
+        for r in records:
+            by_channel[r["_channel"]].append(r)
+        anchor = self.anchor_camera if self.anchor_camera in by_channel else sorted(by_channel)[0]
+        groups = []
+        for a in by_channel[anchor]:
+            members = [a]
+            for ch, rs in by_channel.items():
+                if ch == anchor:
+                    continue
+                best = min(rs, key=lambda r: abs(r["timestamp"] - a["timestamp"]))
+                if abs(best["timestamp"] - a["timestamp"]) * 1000 <= self.sweep_tolerance_ns:
+                    members.append(best)
+            if len(members) == len(by_channel):  # drop frames where a camera has no image in tolerance
+                groups.append((a["timestamp"], a["sample_token"], sorted(members, key=lambda r: r["_channel"])))
+        return groups
+
+    # --------------------------------------------------------------------------------------- frames
+    def _ego_pose(self, token: str, where: str) -> np.ndarray | BadRecord:
+        rec = self.t["ego_pose"].get(token)
+        if rec is None:
+            return BadRecord(where, f"ego_pose token {token} not found in ego_pose.json")
+        return _pose(rec, where)
+
+    def _frame(self, scene: str, index: int, ts_us: int, sample_token: str, members: list[dict]):
+        t = self.t
+        tables = self.version_dir
+        cams = []
+        for sd in members:
+            where = f"{tables / 'sample_data.json'} token {sd['token']}"
+            cs = t["calibrated_sensor"].get(sd.get("calibrated_sensor_token"))
+            if cs is None:
+                yield BadRecord(where, f"calibrated_sensor token {sd.get('calibrated_sensor_token')} not found "
+                                       f"in calibrated_sensor.json ({sd['_channel']})")
+                return
+            K = np.asarray(cs.get("camera_intrinsic") or [], dtype=np.float64)
+            if K.shape != (3, 3):
+                yield BadRecord(f"{tables / 'calibrated_sensor.json'} token {cs['token']}",
+                                f"camera_intrinsic is not 3x3 ({sd['_channel']})")
+                return
+            T_ego_cam = _pose(cs, f"{tables / 'calibrated_sensor.json'} token {cs['token']}")
+            T_world_ego = self._ego_pose(sd.get("ego_pose_token"), where)
+            for v in (T_ego_cam, T_world_ego):
+                if isinstance(v, BadRecord):
+                    yield v
+                    return
+            img_path = self.path / sd["filename"]
+            try:
+                data = img_path.read_bytes()
+            except OSError as e:
+                yield BadRecord(str(img_path), f"cannot read image ({e.strerror or e})")
+                return
+            fmt = FORMATS.get(str(sd.get("fileformat", img_path.suffix.lstrip("."))).lower()) or sniff_format(data)
+            cams.append(
+                CameraImage(
+                    name=sd["_channel"],
+                    timestamp_ns=int(sd["timestamp"]) * 1000,
+                    image_bytes=data,
+                    image_format=fmt or "unknown",
+                    width=int(sd.get("width") or 0),
+                    height=int(sd.get("height") or 0),
+                    K=K,
+                    T_ego_cam=T_ego_cam,
+                    distortion_model="none",
+                    T_world_ego=T_world_ego,
+                    source_ref=str(img_path),
+                )
+            )
+        if not cams:
+            return
+        # The frame's own ego pose: the sample's timestamp when an ego_pose sits exactly there
+        # (nuScenes keeps one for the LIDAR_TOP keyframe), else the anchor (first) camera's.
+        frame_pose = self._pose_at_sample(sample_token, ts_us) if not self.sweeps else None
+        yield Frame(
+            scene=scene,
+            frame_index=index,
+            timestamp_ns=int(ts_us) * 1000,
+            T_world_ego=frame_pose if frame_pose is not None else cams[0].T_world_ego,
+            cameras=cams,
+            source_ref=f"{tables / 'sample.json'} token {sample_token}",
+        )
+
+    def _pose_at_sample(self, sample_token: str, ts_us: int) -> np.ndarray | None:
+        t = self.t
+        if getattr(self, "_pose_by_ts", None) is None:
+            self._pose_by_ts = {r["timestamp"]: r for r in t["ego_pose"].values()}
+        rec = self._pose_by_ts.get(ts_us)
+        if rec is None:
+            return None
+        T = _pose(rec, "ego_pose.json")
+        return None if isinstance(T, BadRecord) else T
+
+
+def _pose(rec: dict, where: str) -> np.ndarray | BadRecord:
+    try:
+        t = np.asarray(rec["translation"], dtype=np.float64)
+        q = np.asarray(rec["rotation"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as e:
+        return BadRecord(where, f"translation/rotation missing or not numeric ({e})")
+    if t.shape != (3,) or q.shape != (4,):
+        return BadRecord(where, f"translation must have 3 values and rotation 4 (w,x,y,z), got {t.shape}, {q.shape}")
+    if not (np.isfinite(t).all() and np.isfinite(q).all()):
+        return BadRecord(where, f"NaN/inf in translation {t.tolist()} or rotation {q.tolist()}")
+    return T_from_quat_wxyz(q, t)
