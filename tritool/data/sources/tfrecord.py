@@ -52,10 +52,12 @@ def masked_crc32c(data: bytes) -> int:
     return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
 
 
-def iter_records(path: str | Path, verify: bool = True) -> Iterator[tuple[int, bytes]]:
-    """Yield (byte offset, payload) for each record; TritoolError naming file and offset on bad framing.
+def scan_records(path: str | Path, verify: bool = True) -> Iterator[tuple[int, int, bytes | None, str | None]]:
+    """Yield (record index, byte offset, payload, problem) per record, streaming (one record in memory).
 
-    Streams: one record in memory at a time.
+    problem is None for a good record. A bad *data* CRC yields (i, offset, None, reason) and scanning
+    goes on (the length was intact, so the next record is found); a bad length CRC, an impossible length
+    or a truncated record yields one final problem and stops (the framing is lost).
     """
     path = Path(path)
     try:
@@ -70,25 +72,37 @@ def iter_records(path: str | Path, verify: bool = True) -> Iterator[tuple[int, b
             head = f.read(12)
             if not head:
                 return
-            where = f"{path} record {index} (byte {offset})"
             if len(head) < 12:
-                raise TritoolError(f"truncated TFRecord header ({len(head)} of 12 bytes)", where)
+                yield index, offset, None, f"truncated TFRecord: {len(head)} of 12 header bytes at the end"
+                return
             (length,) = struct.unpack("<Q", head[:8])
             (len_crc,) = struct.unpack("<I", head[8:])
             if verify and masked_crc32c(head[:8]) != len_crc:
-                raise TritoolError("bad TFRecord length CRC (corrupt file)", where)
+                yield index, offset, None, "bad TFRecord length CRC (corrupt file; cannot find later records)"
+                return
             if length > MAX_RECORD_BYTES or offset + 16 + length > size:
-                raise TritoolError(
-                    f"TFRecord length {length} runs past the end of the file ({size} bytes): truncated", where
+                yield index, offset, None, (
+                    f"truncated TFRecord: record of {length} bytes runs past the end of the file ({size} bytes)"
                 )
+                return
             payload = f.read(length)
             tail = f.read(4)
             if len(payload) != length or len(tail) != 4:
-                raise TritoolError("truncated TFRecord payload", where)
+                yield index, offset, None, "truncated TFRecord payload"
+                return
             if verify and masked_crc32c(payload) != struct.unpack("<I", tail)[0]:
-                raise TritoolError("bad TFRecord data CRC (corrupt record)", where)
-            yield offset, payload
+                yield index, offset, None, "bad TFRecord data CRC (corrupt record)"
+            else:
+                yield index, offset, payload, None
             index += 1
+
+
+def iter_records(path: str | Path, verify: bool = True) -> Iterator[bytes]:
+    """Payloads of every record; TritoolError naming file, record and byte offset on the first problem."""
+    for index, offset, payload, problem in scan_records(path, verify):
+        if problem is not None:
+            raise TritoolError(problem, f"{path} record {index} (byte {offset})")
+        yield payload
 
 
 def encode_record(payload: bytes) -> bytes:

@@ -1,0 +1,53 @@
+"""`tritool eval-recon RUN_DIR --data SHARDS --cams 7 [--resolution HxW,...] [--out DIR] [--report DIR]`."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from tritool.cli.common import console, out, progress, split_list, user_errors
+
+
+def eval_cmd(
+    run_dir: Path = typer.Argument(..., help="Run directory from tritool fit (or a checkpoint file)."),
+    data: Path = typer.Option(..., "--data", help="Shards directory."),
+    cams: List[str] = typer.Option(["all"], "--cams", help="Camera set: a count, all, or NAME,NAME; repeatable."),
+    resolution: Optional[str] = typer.Option(None, help="HxW[,HxW...] render resolutions (default: training size)."),
+    split: str = typer.Option("val", help="val (held-out scenes) | train | all."),
+    limit: Optional[int] = typer.Option(None, help="At most this many frames."),
+    lpips: bool = typer.Option(False, "--lpips", help="Also LPIPS-alex (needs the offline AlexNet weights)."),
+    masks: Optional[Path] = typer.Option(None, help="Folder of <CAMERA>.png masks; non-zero pixels are excluded."),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="Where metrics.json/per_image.csv go (default RUN_DIR/eval)."),
+    report: Optional[Path] = typer.Option(None, "--report", help="Write PNG grids, plane PCA and index.html here."),
+    device: str = typer.Option("cpu", help="cpu | cuda"),
+):
+    """PSNR/SSIM(/LPIPS) per camera set, resolution and camera on held-out frames, with baselines."""
+    from tritool.data.dataset import parse_hw
+    from tritool.engine.evaluate import EvalRequest, evaluate
+    from tritool.metrics.report import per_camera_table, summary_table, write_outputs, write_report
+
+    with user_errors():
+        resolutions = [parse_hw(r) for r in split_list(resolution)] if resolution else None
+        req = EvalRequest(cam_sets=list(cams), resolutions=resolutions, split=split, limit=limit, lpips=lpips,
+                          masks_dir=masks, report_dir=report)
+        t0 = time.perf_counter()
+        with progress(transient=True) as bar:
+            task = bar.add_task("eval", total=None, info="")
+            result, pictures = evaluate(run_dir, data, req, device=device,
+                                        on_progress=lambda d, t: bar.update(task, completed=d, total=t))
+        target = out_dir or (run_dir / "eval" if run_dir.is_dir() else run_dir.parent / "eval")
+        mpath, cpath = write_outputs(result, target)
+        out.print(summary_table(result["summary"], split))
+        out.print(per_camera_table(result["summary"]))
+        secs = [f for f in result["frame_seconds"]]
+        if secs:
+            worst = max(secs, key=lambda f: f["cams"])
+            console.print(f"render time per frame: {worst['seconds']:.2f} s for {worst['cams']} cameras at {worst['resolution']}")
+        console.print(f"split '{split}': scenes {', '.join(result['scenes'])}; wrote {mpath} and {cpath} "
+                      f"({time.perf_counter() - t0:.1f} s)")
+        if report is not None:
+            index = write_report(result, pictures, report)
+            console.print(f"report: {index}")

@@ -1,0 +1,184 @@
+"""A transform tree (ROS tf2 semantics) for log adapters: static and time-varying edges, slerp in between.
+
+An edge `parent <- child` holds `T_parent_child` (maps child-frame points into the parent frame), which
+is what ROS `geometry_msgs/TransformStamped` (header.frame_id = parent, child_frame_id = child) and
+Foxglove `FrameTransform` (parent_frame_id, child_frame_id) carry: translation = the child's origin in
+the parent frame, rotation = quaternion **x, y, z, w** (converted with `T_from_quat_xyzw`, never by
+position). Every frame has at most one parent; a new parent replaces the old edge (as tf2 does). An edge keeps
+the kind (static / time-varying) it was first seen with.
+
+`lookup(target, source, t_ns)` returns `T_target_source` through the common ancestor. A time-varying edge
+is interpolated between the two stamps around `t_ns` (slerp on rotation, linear on translation via
+`tritool.geometry.se3.interpolate_T`); outside its stamps it is only used when the nearest stamp is within
+`tolerance_ns` (tf2 never extrapolates; the tolerance covers a log's first/last image). `prune()` keeps
+the history bounded on long logs.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_left
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tritool.geometry.se3 import T_from_quat_xyzw, interpolate_T, invert_T
+
+
+class TfLookupError(Exception):
+    """A lookup that cannot be answered (frames not connected, or no transform at that time)."""
+
+
+@dataclass
+class _Edge:
+    parent: str
+    static: bool
+    stamps: list[int] = field(default_factory=list)
+    mats: list[np.ndarray] = field(default_factory=list)
+
+
+def transform_from_xyzw(translation_xyz, rotation_xyzw) -> np.ndarray:
+    """T from a translation (x, y, z) and a quaternion in **x, y, z, w** order (ROS/Foxglove)."""
+    return T_from_quat_xyzw(rotation_xyzw, translation_xyz)
+
+
+class TfTree:
+    def __init__(self, tolerance_ns: int = 0):
+        self.tolerance_ns = int(tolerance_ns)
+        self._edges: dict[str, _Edge] = {}
+        self.version = 0  # bumped whenever the tree's shape changes (new edge, new parent)
+        self.reparented = 0
+
+    # ------------------------------------------------------------------------------------ building
+    def add(self, parent: str, child: str, T_parent_child: np.ndarray, stamp_ns: int = 0, static: bool = False):
+        if not parent or not child:
+            raise ValueError(f"transform needs both frame ids (parent={parent!r}, child={child!r})")
+        if parent == child:
+            raise ValueError(f"transform from frame {child!r} to itself")
+        T = np.asarray(T_parent_child, dtype=np.float64)
+        e = self._edges.get(child)
+        if e is None or e.parent != parent:
+            if e is not None:
+                self.reparented += 1
+            if self._creates_cycle(parent, child):
+                raise ValueError(f"transform {parent!r} <- {child!r} would make a cycle in the TF tree")
+            e = self._edges[child] = _Edge(parent, static)
+            self.version += 1
+        # As in tf2, an edge keeps the kind it was first seen with: a static edge published again on
+        # /tf stays static (latest value), a time-varying one published on /tf_static gains a sample.
+        if e.static:
+            e.stamps, e.mats = [int(stamp_ns)], [T]
+            return
+        i = bisect_left(e.stamps, int(stamp_ns))
+        if i < len(e.stamps) and e.stamps[i] == stamp_ns:
+            e.mats[i] = T  # same stamp again: the newer message wins
+        else:
+            e.stamps.insert(i, int(stamp_ns))
+            e.mats.insert(i, T)
+
+    def add_xyzw(self, parent, child, translation_xyz, rotation_xyzw, stamp_ns=0, static=False):
+        self.add(parent, child, transform_from_xyzw(translation_xyz, rotation_xyzw), stamp_ns, static)
+
+    def _creates_cycle(self, parent: str, child: str) -> bool:
+        f, seen = parent, set()
+        while f in self._edges and f not in seen:
+            if f == child:
+                return True
+            seen.add(f)
+            f = self._edges[f].parent
+        return f == child
+
+    def prune(self, before_ns: int) -> None:
+        """Forget time-varying samples older than `before_ns`, keeping the last one before it."""
+        for e in self._edges.values():
+            if not e.static and len(e.stamps) > 2:
+                i = bisect_left(e.stamps, int(before_ns)) - 1
+                if i > 0:
+                    del e.stamps[:i]
+                    del e.mats[:i]
+
+    # ------------------------------------------------------------------------------------- queries
+    def frames(self) -> set[str]:
+        return set(self._edges) | {e.parent for e in self._edges.values()}
+
+    def parent(self, frame: str) -> str | None:
+        e = self._edges.get(frame)
+        return None if e is None else e.parent
+
+    def _path_to_root(self, frame: str) -> list[str]:
+        path = [frame]
+        while path[-1] in self._edges:
+            path.append(self._edges[path[-1]].parent)
+            if len(path) > len(self._edges) + 1:  # cannot happen (add() refuses cycles); be safe
+                raise TfLookupError(f"cycle in the TF tree above {frame!r}")
+        return path
+
+    def chain(self, target: str, source: str) -> list[str] | None:
+        """Child frames of the edges between target and source (None when not connected)."""
+        if target == source:
+            return []
+        up_s, up_t = self._path_to_root(source), self._path_to_root(target)
+        common = set(up_t)
+        anc = next((f for f in up_s if f in common), None)
+        if anc is None:
+            return None
+        return up_s[: up_s.index(anc)] + up_t[: up_t.index(anc)]
+
+    def connected(self, a: str, b: str) -> bool:
+        return self.chain(a, b) is not None
+
+    def dynamic_edges(self, target: str, source: str) -> list[str]:
+        return [c for c in (self.chain(target, source) or []) if not self._edges[c].static]
+
+    def latest_stamp(self, child: str) -> int | None:
+        e = self._edges.get(child)
+        return None if e is None or not e.stamps else e.stamps[-1]
+
+    def covers(self, target: str, source: str, t_ns: int) -> bool:
+        """True when every time-varying edge between the frames has a sample at or after t_ns."""
+        return all(self._edges[c].stamps[-1] >= t_ns for c in self.dynamic_edges(target, source))
+
+    def edge_at(self, child: str, t_ns: int) -> np.ndarray:
+        e = self._edges[child]
+        if e.static:
+            return e.mats[0]
+        st = e.stamps
+        i = bisect_left(st, int(t_ns))
+        if i < len(st) and st[i] == t_ns:
+            return e.mats[i]
+        if 0 < i < len(st):
+            alpha = (t_ns - st[i - 1]) / (st[i] - st[i - 1])
+            return interpolate_T(e.mats[i - 1], e.mats[i], alpha)
+        j = 0 if i == 0 else len(st) - 1
+        if abs(int(t_ns) - st[j]) <= self.tolerance_ns:
+            return e.mats[j]
+        raise TfLookupError(
+            f"no transform {e.parent!r} <- {child!r} at t={t_ns} ns: it has samples from {st[0]} to {st[-1]} "
+            f"(off by {abs(int(t_ns) - st[j]) / 1e6:.1f} ms; tolerance {self.tolerance_ns / 1e6:g} ms)"
+        )
+
+    def lookup(self, target: str, source: str, t_ns: int) -> np.ndarray:
+        """T_target_source at time t_ns (maps source-frame points into the target frame)."""
+        if target == source:
+            return np.eye(4)
+        known = self.frames()
+        for f in (target, source):
+            if f not in known:
+                raise TfLookupError(f"frame {f!r} is not in the TF tree (frames: {sorted(self.frames())})")
+        up_s, up_t = self._path_to_root(source), self._path_to_root(target)
+        common = set(up_t)
+        anc = next((f for f in up_s if f in common), None)
+        if anc is None:
+            raise TfLookupError(
+                f"frames {target!r} and {source!r} are not connected in the TF tree "
+                f"(roots {up_t[-1]!r} and {up_s[-1]!r})"
+            )
+        T_anc_source = self._compose(up_s[: up_s.index(anc)], t_ns)
+        T_anc_target = self._compose(up_t[: up_t.index(anc)], t_ns)
+        return invert_T(T_anc_target) @ T_anc_source
+
+    def _compose(self, children_upwards: list[str], t_ns: int) -> np.ndarray:
+        """T_ancestor_frame for the path frame -> ... -> ancestor (children listed from the frame up)."""
+        T = np.eye(4)
+        for c in children_upwards:
+            T = self.edge_at(c, t_ns) @ T
+        return T

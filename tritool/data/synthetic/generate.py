@@ -1,0 +1,169 @@
+"""Synthetic scenes -> `Frame` records (JPEG images, exact calibrations, per-image ego poses, depth PNGs),
+and the bundled sample set.
+
+Timing: frame k of a scene is at `scene.base_timestamp_ns + k * 100 ms` (10 Hz); each camera fires
+`time_offset_ns` later (k * 5 ms in rig order, CAM_FRONT_WIDE at the frame time) and is rendered from the ego
+pose at its own timestamp, which is also its `CameraImage.T_world_ego`. All timestamps are multiples of
+1000 ns, so nuScenes' µs round trip is exact. Depth: 16-bit PNG of camera-frame z in units of
+`depth_scale` metres (default 0.01 m), rounded, clipped to [1, 65535] where there is a surface, 0 = sky.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from tritool.data.frame import CameraImage, Frame
+from tritool.data.images import encode_jpeg, encode_png
+from tritool.errors import TritoolError
+
+from .raycast import render_camera
+from .rig import DEFAULT_IMAGE_HW, rig_cameras
+from .scene import SceneSpec, make_scene
+
+DEFAULT_DEPTH_SCALE = 0.01  # metres per PNG unit: 0.01 m resolution, 655.35 m range
+GENERATOR_VERSION = 1
+
+# The bundled sample set: (scene name, seed). The last scene is the held-out one (same style, unseen).
+SAMPLE_SCENES: tuple[tuple[str, int], ...] = (("synth-0000", 0), ("synth-0001", 1), ("synth-0002", 2))
+SAMPLE_FRAMES = 16
+SAMPLE_JPEG_QUALITY = 90
+HELD_OUT_SCENE = SAMPLE_SCENES[-1][0]
+
+
+def encode_depth_png(depth_m: np.ndarray, scale: float = DEFAULT_DEPTH_SCALE) -> bytes:
+    """(H, W) metres (0 = none) -> 16-bit PNG bytes in units of `scale` metres."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    q = np.round(d / scale)
+    q = np.where(d > 0, np.clip(q, 1, 65535), 0).astype(np.uint16)
+    return encode_png(q)
+
+
+def generate_scene(
+    seed: int,
+    name: str | None = None,
+    n_frames: int = SAMPLE_FRAMES,
+    image_hw: tuple[int, int] = DEFAULT_IMAGE_HW,
+    *,
+    cameras: Sequence[str] | None = None,
+    jpeg_quality: int = SAMPLE_JPEG_QUALITY,
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    with_depth: bool = True,
+    spec: SceneSpec | None = None,
+) -> list[Frame]:
+    """Render `n_frames` frames of the scene of `seed` (or of `spec`) into the rig (or the named cameras).
+
+    Returns tritool Frames: cameras in rig order, JPEG bytes, K for `image_hw` (H, W), T_ego_cam,
+    T_world_ego at each camera's own timestamp, and the depth PNG in `depth_bytes` (`depth_scale` m/unit).
+    """
+    if n_frames < 1:
+        raise TritoolError(f"n_frames must be >= 1, got {n_frames}")
+    H, W = int(image_hw[0]), int(image_hw[1])
+    if H < 2 or W < 2:
+        raise TritoolError(f"image size must be at least 2x2, got {H}x{W}")
+    scene = spec if spec is not None else make_scene(seed, name)
+    name = name or scene.name
+    cams = rig_cameras(cameras)
+    frames = []
+    for k in range(n_frames):
+        ts = scene.frame_timestamp_ns(k)
+        images = []
+        for cam in cams:
+            cts = ts + cam.time_offset_ns
+            rgb, depth, K, T_world_ego = render_camera(scene, cam, cts, (H, W))
+            extra = {"synthetic": {"seed": int(scene.seed), "scene": name, "generator_version": GENERATOR_VERSION}}
+            images.append(
+                CameraImage(
+                    name=cam.name,
+                    timestamp_ns=int(cts),
+                    image_bytes=encode_jpeg(rgb, jpeg_quality),
+                    image_format="jpeg",
+                    width=W,
+                    height=H,
+                    K=K,
+                    T_ego_cam=cam.T_ego_cam,
+                    distortion_model="none",
+                    T_world_ego=T_world_ego,
+                    depth_bytes=encode_depth_png(depth, depth_scale) if with_depth else None,
+                    depth_scale=float(depth_scale) if with_depth else 0.0,
+                    extra_json=json.dumps(extra, sort_keys=True),
+                    source_ref=f"synthetic:{name}:frame={k}:{cam.name}",
+                )
+            )
+        frames.append(
+            Frame(
+                scene=name,
+                frame_index=k,
+                timestamp_ns=int(ts),
+                T_world_ego=scene.trajectory.T_world_ego_at_ns(ts),
+                cameras=images,
+                source_ref=f"synthetic:{name}:seed={scene.seed}:frame={k}",
+            )
+        )
+    return frames
+
+
+def generate_sample_scenes(
+    n_frames: int = SAMPLE_FRAMES,
+    image_hw: tuple[int, int] = DEFAULT_IMAGE_HW,
+    scenes: Sequence[tuple[str, int]] = SAMPLE_SCENES,
+    jpeg_quality: int = SAMPLE_JPEG_QUALITY,
+) -> dict[str, list[Frame]]:
+    """The bundled scenes as {name: frames}; other layouts (MCAP, Waymo v2) can reuse one of them."""
+    return {name: generate_scene(seed, name, n_frames, image_hw, jpeg_quality=jpeg_quality) for name, seed in scenes}
+
+
+_MARKER = ".tritool-synthetic"
+
+
+def _clear_ours(folder: Path) -> None:
+    """Remove a previous sample-set folder, but only one we wrote (it carries our marker file)."""
+    if not folder.exists():
+        return
+    if not (folder / _MARKER).exists():
+        if any(folder.iterdir()):
+            raise TritoolError("folder exists and was not written by `tritool sample-data`; refusing to overwrite", folder)
+        return
+    shutil.rmtree(folder)
+
+
+def write_sample_data(
+    out_dir: str | Path,
+    n_frames: int = SAMPLE_FRAMES,
+    image_hw: tuple[int, int] = DEFAULT_IMAGE_HW,
+    scenes: Sequence[tuple[str, int]] = SAMPLE_SCENES,
+    jpeg_quality: int = SAMPLE_JPEG_QUALITY,
+    frames_by_scene: dict[str, list[Frame]] | None = None,
+) -> dict:
+    """Write the sample set's nuScenes copy to `<out_dir>/nuscenes/` (byte-identical on every run).
+
+    Returns a summary: {"nuscenes": {path, scenes, frames, images, files, bytes}, "held_out_scene": ...}.
+    Pass `frames_by_scene` to reuse frames already generated (e.g. for further layouts).
+    """
+    from .nuscenes_writer import write_nuscenes
+
+    out_dir = Path(out_dir)
+    if frames_by_scene is None:
+        frames_by_scene = generate_sample_scenes(n_frames, image_hw, scenes, jpeg_quality)
+    nus = out_dir / "nuscenes"
+    _clear_ours(nus)
+    info = write_nuscenes(frames_by_scene, nus)
+    (nus / _MARKER).write_text(json.dumps({"generator_version": GENERATOR_VERSION,
+                                           "scenes": [list(s) for s in scenes]}, sort_keys=True) + "\n")
+    files = sorted(p for p in nus.rglob("*") if p.is_file())
+    return {
+        "nuscenes": {
+            "path": str(nus),
+            "scenes": sorted(frames_by_scene),
+            "frames": sum(len(v) for v in frames_by_scene.values()),
+            "images": info["images"],
+            "files": len(files),
+            "bytes": sum(p.stat().st_size for p in files),
+        },
+        "held_out_scene": HELD_OUT_SCENE if HELD_OUT_SCENE in frames_by_scene else sorted(frames_by_scene)[-1],
+        "image_hw": [int(image_hw[0]), int(image_hw[1])],
+    }

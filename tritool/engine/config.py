@@ -1,0 +1,89 @@
+"""Training configuration (composed with the model's ModelConfig) and its presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from tritool.model.presets import ModelConfig, apply_overrides, config_from_dict, config_to_dict, get_preset
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 1500
+    frames_per_step: int = 1  # frames per step per process (each frame: all selected cameras)
+    rays_per_step: int = 2048  # random rays for the L1 term, over all cameras of the step's frames
+    lpips_patches: int = 2  # patches per step rendered for LPIPS (0 disables LPIPS)
+    patch_size: int = 32
+    patch_stride: int = 1
+    lambda_lpips: float = 0.5  # paper §4: lambda_LPIPS = lambda_1 = 0.5
+    lambda_l1: float = 0.5
+    lambda_depth: float = 0.0  # > 0 uses depth labels when the shards carry them (appendix B)
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 50
+    min_lr_ratio: float = 0.05  # cosine decays to lr * min_lr_ratio
+    grad_clip: float = 1.0
+    seed: int = 0
+    checkpoint_every: int = 250
+    keep_checkpoints: int = 3
+    log_every: int = 10
+    num_workers: int = 0  # DataLoader processes decoding JPEGs
+    cams: str = "all"
+    val_scenes: list[str] | None = None  # None: the manifest's split
+
+
+@dataclass
+class FitConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    preset: str = "cpu-small"
+
+
+TRAIN_PRESETS = {
+    "cpu-small": TrainConfig(),
+    "paper": TrainConfig(steps=100_000, frames_per_step=1, rays_per_step=8192, lpips_patches=4, lr=4e-4,
+                         warmup_steps=1000, checkpoint_every=2000, num_workers=4),
+}
+
+
+def get_fit_preset(name: str) -> FitConfig:
+    from tritool.errors import TritoolError
+
+    if name not in TRAIN_PRESETS:
+        raise TritoolError(f"unknown preset {name!r}; choose from {', '.join(TRAIN_PRESETS)}")
+    return FitConfig(model=get_preset(name), train=dataclasses.replace(TRAIN_PRESETS[name]), preset=name)
+
+
+def fit_config_to_dict(cfg: FitConfig) -> dict:
+    return {"preset": cfg.preset, "model": config_to_dict(cfg.model), "train": dataclasses.asdict(cfg.train)}
+
+
+def fit_config_from_dict(d: dict) -> FitConfig:
+    return FitConfig(model=config_from_dict(d["model"]), train=TrainConfig(**d["train"]), preset=d.get("preset", "?"))
+
+
+def override_fit(cfg: FitConfig, overrides: list[str]) -> FitConfig:
+    """'train.lr=1e-3' / 'model.encoder.backbone=resnet18' / 'lifting.variant=grid' (model is the default root)."""
+    import json
+
+    from tritool.errors import TritoolError
+
+    model_over = []
+    train = dataclasses.asdict(cfg.train)
+    for o in overrides:
+        if "=" not in o:
+            raise TritoolError(f"override {o!r} must look like key=value")
+        key, value = o.split("=", 1)
+        if key.startswith("train."):
+            name = key[len("train."):]
+            if name not in train:
+                raise TritoolError(f"unknown train setting {name!r}; have {', '.join(train)}")
+            try:
+                train[name] = json.loads(value)
+            except json.JSONDecodeError:
+                train[name] = value
+        else:
+            model_over.append(o[len("model."):] if key.startswith("model.") else o)
+    return FitConfig(model=apply_overrides(cfg.model, model_over) if model_over else cfg.model,
+                     train=TrainConfig(**train), preset=cfg.preset)

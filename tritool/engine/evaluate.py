@@ -1,0 +1,250 @@
+"""`tritool eval-recon`: encode held-out frames into triplanes, render every selected camera at each
+requested resolution, score against ground truth with the pinned metrics (SPEC §6), next to two baselines
+computed on the same images:
+
+- mean colour: every pixel predicted as the training split's mean colour of that camera;
+- equal budget: each camera image downsampled so that all cameras together keep as many floats as the
+  triplane (D_f * (Sx*Sy + Sx*Sz + Sy*Sz)), then upsampled back bicubically.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import torch
+
+from tritool import __version__
+from tritool.data.dataset import load_view, resolve_cameras
+from tritool.data.shards import ShardSet, manifest_hash, sha256_file
+from tritool.errors import TritoolError
+from tritool.metrics.image import METRIC_SETTINGS, mean_std, psnr, ssim
+
+METHODS = ("triplane", "mean_colour", "equal_budget")
+
+
+@dataclass
+class EvalRequest:
+    cam_sets: list[str]  # each: a count, "all", or comma-separated names
+    resolutions: list[tuple[int, int]] | None = None  # None: the model's training resolution
+    split: str = "val"
+    limit: int | None = None
+    lpips: bool = False
+    masks_dir: Path | None = None  # <CAMERA>.png per camera; non-zero pixels are excluded from metrics
+    report_dir: Path | None = None
+    render_chunk: int = 16384
+
+
+def triplane_floats(model) -> int:
+    sx, sy, sz = model.grid_spec.shape
+    return model.cfg.feat_dim * (sx * sy + sx * sz + sy * sz)
+
+
+def equal_budget_baseline(gt: np.ndarray, n_cameras: int, floats: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """gt (H, W, 3) -> (reconstruction (H, W, 3), kept (h, w)) with h*w*3*n_cameras <= floats."""
+    H, W = gt.shape[:2]
+    pixels = floats / (3 * n_cameras)
+    scale = min(1.0, math.sqrt(pixels / (H * W)))
+    h, w = max(1, int(H * scale)), max(1, int(W * scale))
+    small = cv2.resize(gt.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    return np.clip(cv2.resize(small, (W, H), interpolation=cv2.INTER_CUBIC), 0, 1), (h, w)
+
+
+def train_mean_colours(ds: ShardSet, cameras: list[str], train_scenes: list[str] | None, hw=(32, 48)) -> dict:
+    """Per camera mean RGB over the training split (small decode for speed; a mean is resolution-free)."""
+    sums = {c: np.zeros(3) for c in cameras}
+    count = 0
+    if train_scenes and not set(train_scenes) & set(ds.scenes()):
+        train_scenes = None  # other shards than the run trained on: use their own train split
+    for frame in ds.iter_frames(split=None if train_scenes else "train", scenes=train_scenes):
+        by = {c.name: c for c in frame.cameras}
+        for c in cameras:
+            if c in by:
+                img, _, _ = load_view(by[c], hw)
+                sums[c] += img.mean(dim=(1, 2)).double().numpy()
+        count += 1
+    if count == 0:
+        raise TritoolError("training split is empty: cannot compute the mean-colour baseline", ds.root)
+    return {c: (s / count).tolist() for c, s in sums.items()}
+
+
+def _load_masks(masks_dir: Path | None, cameras: list[str]) -> dict[str, np.ndarray]:
+    if masks_dir is None:
+        return {}
+    out = {}
+    for c in cameras:
+        p = Path(masks_dir) / f"{c}.png"
+        if p.exists():
+            m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            if m is None:
+                raise TritoolError("cannot read mask PNG", p)
+            out[c] = m
+    return out
+
+
+def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
+             on_progress: Callable[[int, int], None] | None = None) -> tuple[dict, list[dict]]:
+    from tritool.engine.train import load_model
+
+    model, cfg, ckpt_path = load_model(run_dir, device)
+    ds = ShardSet(data)
+    rig = ds.camera_names
+    trained_on = _trained_cameras(Path(run_dir), ckpt_path)
+    cam_sets = []
+    for spec in req.cam_sets:
+        try:
+            cams = resolve_cameras(rig, spec)
+        except TritoolError as e:
+            raise TritoolError(f"{e.message} (checkpoint {ckpt_path.name} was trained on {trained_on})", data) from None
+        cam_sets.append((str(spec), cams))
+    resolutions = req.resolutions or [tuple(cfg.model.image_hw)]
+    if req.split not in ("train", "val", "all"):
+        raise TritoolError(f"--split must be train, val or all, got {req.split!r}")
+    refs = ds.refs(split=req.split)
+    if not refs:
+        raise TritoolError(f"split {req.split!r} is empty (scenes: "
+                           f"{[(s['name'], s['split']) for s in ds.manifest['scenes']]})", data)
+    if req.limit:
+        refs = refs[: req.limit]
+    all_cams = sorted({c for _, cams in cam_sets for c in cams}, key=rig.index)
+    train_scenes = _train_scenes_of_run(Path(run_dir))
+    means = train_mean_colours(ds, all_cams, train_scenes)
+    masks = _load_masks(req.masks_dir, all_cams)
+    floats = triplane_floats(model)
+    lpips_fn = None
+    if req.lpips:
+        from tritool.model.lpips_weights import build_lpips
+
+        lpips_fn = build_lpips("alex").to(device).eval()
+
+    rows: list[dict] = []
+    frame_times = []
+    pictures = []
+    total = len(refs) * len(cam_sets)
+    done = 0
+    for ref in refs:
+        frame = ds.read_frame(ref)
+        by = {c.name: c for c in frame.cameras}
+        for set_name, cams in cam_sets:
+            missing = [c for c in cams if c not in by]
+            if missing:
+                raise TritoolError(f"frame lacks camera(s) {missing}", frame.source_ref)
+            t0 = time.perf_counter()
+            enc = [load_view(by[c], tuple(cfg.model.image_hw)) for c in cams]
+            images = torch.stack([e[0] for e in enc])[None].to(device)
+            K_enc = torch.stack([e[1] for e in enc])[None].to(device)
+            T = torch.stack([torch.from_numpy(np.asarray(by[c].T_ego_cam)).float() for c in cams])[None].to(device)
+            with torch.no_grad():
+                planes = model.encode(images, K_enc, T)
+            for (H, W) in resolutions:
+                gts, Ks = [], []
+                for c in cams:
+                    img, K, _ = load_view(by[c], (H, W))
+                    gts.append(img)
+                    Ks.append(K)
+                with torch.no_grad():
+                    rgb, depth, _ = model.renderer.render_image(planes, torch.stack(Ks)[None].to(device), T, H, W,
+                                                                chunk=req.render_chunk)
+                rgb = rgb[0].clamp(0, 1).cpu()
+                frame_times.append({"cams": len(cams), "resolution": f"{H}x{W}", "seconds": time.perf_counter() - t0})
+                for k, c in enumerate(cams):
+                    gt = gts[k].permute(1, 2, 0).numpy().astype(np.float64)
+                    pred = rgb[k].permute(1, 2, 0).numpy().astype(np.float64)
+                    keep = None
+                    if c in masks:
+                        keep = cv2.resize(masks[c], (W, H), interpolation=cv2.INTER_NEAREST) == 0
+                    preds = {
+                        "triplane": pred,
+                        "mean_colour": np.broadcast_to(np.asarray(means[c]), gt.shape),
+                        "equal_budget": equal_budget_baseline(gt, len(cams), floats)[0],
+                    }
+                    for method, p in preds.items():
+                        row = {"scene": ref.scene, "frame_index": ref.frame_index, "cam_set": set_name,
+                               "resolution": f"{H}x{W}", "camera": c, "method": method,
+                               "psnr": psnr(gt, p, keep), "ssim": ssim(gt, p, keep)}
+                        if lpips_fn is not None:
+                            row["lpips"] = _lpips(lpips_fn, gt, p, device)
+                        rows.append(row)
+                if req.report_dir is not None:
+                    pictures.append({"scene": ref.scene, "frame_index": ref.frame_index, "cam_set": set_name,
+                                     "resolution": f"{H}x{W}", "cams": cams,
+                                     "gt": torch.stack(gts).numpy(), "pred": rgb.numpy(), "depth": depth[0].cpu().numpy(),
+                                     "planes": [p[0].cpu().numpy() for p in planes]})
+            done += 1
+            if on_progress:
+                on_progress(done, total)
+
+    summary = summarise(rows, cam_sets, resolutions, lpips_fn is not None)
+    result = {
+        "tritool_version": __version__,
+        "checkpoint": str(ckpt_path),
+        "checkpoint_sha256": sha256_file(ckpt_path),
+        "data": str(data),
+        "manifest_sha256": manifest_hash(Path(data)),
+        "split": req.split,
+        "scenes": sorted({r.scene for r in refs}),
+        "frames": len(refs),
+        "trained_on_cameras": trained_on,
+        "train_scenes": train_scenes,
+        "metric_settings": METRIC_SETTINGS,
+        "psnr_inf_policy": "identical images give PSNR = inf (JSON: Infinity); a mean over any inf is inf",
+        "masks": str(req.masks_dir) if req.masks_dir else None,
+        "baselines": {
+            "mean_colour": "every pixel = the training split's mean colour of that camera",
+            "equal_budget": f"each camera downsampled so all cameras keep <= {floats} floats (the triplane's "
+                            "D_f*(SxSy+SxSz+SySz)), upsampled bicubically",
+        },
+        "triplane_floats": floats,
+        "train_mean_colours": means,
+        "frame_seconds": frame_times,
+        "summary": summary,
+        "per_image": rows,
+    }
+    return result, pictures
+
+
+def summarise(rows: list[dict], cam_sets, resolutions, with_lpips: bool) -> list[dict]:
+    """Mean/std per (camera set, resolution, method) and per camera within it."""
+    out = []
+    metrics = ("psnr", "ssim", "lpips") if with_lpips else ("psnr", "ssim")
+    for set_name, cams in cam_sets:
+        for (H, W) in resolutions:
+            res = f"{H}x{W}"
+            for method in METHODS:
+                sel = [r for r in rows if r["cam_set"] == set_name and r["resolution"] == res and r["method"] == method]
+                entry = {"cam_set": set_name, "cameras": cams, "resolution": res, "method": method,
+                         "images": len(sel), "frames": len({(r["scene"], r["frame_index"]) for r in sel})}
+                for m in metrics:
+                    entry[f"{m}_mean"], entry[f"{m}_std"] = mean_std([r[m] for r in sel])
+                entry["per_camera"] = {}
+                for c in cams:
+                    sc = [r for r in sel if r["camera"] == c]
+                    entry["per_camera"][c] = {f"{m}_mean": mean_std([r[m] for r in sc])[0] for m in metrics}
+                out.append(entry)
+    return out
+
+
+def _lpips(fn, gt, pred, device) -> float:
+    a = torch.from_numpy(np.ascontiguousarray(gt)).permute(2, 0, 1)[None].float().to(device) * 2 - 1
+    b = torch.from_numpy(np.ascontiguousarray(pred)).permute(2, 0, 1)[None].float().to(device) * 2 - 1
+    with torch.no_grad():
+        return float(fn(a, b).reshape(()))
+
+
+def _trained_cameras(run_dir: Path, ckpt: Path) -> list[str] | None:
+    import json
+
+    p = (run_dir if run_dir.is_dir() else ckpt.parent) / "config.json"
+    return json.loads(p.read_text()).get("cameras") if p.exists() else None
+
+
+def _train_scenes_of_run(run_dir: Path) -> list[str] | None:
+    import json
+
+    p = run_dir / "config.json"
+    return json.loads(p.read_text()).get("train_scenes") if p.exists() else None

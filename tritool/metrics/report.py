@@ -1,0 +1,154 @@
+"""Eval outputs: metrics.json, per_image.csv, a rich table, and a browsable report (PNG + index.html)."""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from rich.table import Table
+
+from tritool.atomic import atomic_path, write_bytes_atomic, write_json_atomic
+from tritool.data.images import encode_png
+
+CSV_FIELDS = ["scene", "frame_index", "cam_set", "resolution", "camera", "method", "psnr", "ssim", "lpips"]
+
+
+def fmt(v: float, digits: int) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if math.isinf(v):
+        return "inf"
+    return f"{v:.{digits}f}"
+
+
+def summary_table(summary: list[dict], split: str) -> Table:
+    with_lpips = any("lpips_mean" in e for e in summary)
+    t = Table(title=f"reconstruction on split '{split}' (PSNR dB / SSIM{' / LPIPS' if with_lpips else ''}, mean ± std)")
+    for col in ["cameras", "resolution", "method", "PSNR", "SSIM"] + (["LPIPS"] if with_lpips else []) + ["frames"]:
+        t.add_column(col)
+    for e in summary:
+        row = [e["cam_set"], e["resolution"], e["method"],
+               f"{fmt(e['psnr_mean'], 2)} ± {fmt(e['psnr_std'], 2)}", f"{fmt(e['ssim_mean'], 4)} ± {fmt(e['ssim_std'], 4)}"]
+        if with_lpips:
+            row.append(f"{fmt(e['lpips_mean'], 4)} ± {fmt(e['lpips_std'], 4)}")
+        row.append(str(e["frames"]))
+        t.add_row(*row, style="bold" if e["method"] == "triplane" else None)
+    return t
+
+
+def per_camera_table(summary: list[dict]) -> Table:
+    t = Table(title="per camera (triplane, PSNR dB / SSIM)")
+    for col in ("cameras", "resolution", "camera", "PSNR", "SSIM"):
+        t.add_column(col)
+    for e in summary:
+        if e["method"] != "triplane":
+            continue
+        for cam, m in e["per_camera"].items():
+            t.add_row(e["cam_set"], e["resolution"], cam, fmt(m["psnr_mean"], 2), fmt(m["ssim_mean"], 4))
+    return t
+
+
+def write_outputs(result: dict, out_dir: Path) -> tuple[Path, Path]:
+    out_dir = Path(out_dir)
+    write_json_atomic(out_dir / "metrics.json", result)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in result["per_image"]:
+        w.writerow({k: (repr(float(v)) if isinstance(v, float) else v) for k, v in r.items()})
+    write_bytes_atomic(out_dir / "per_image.csv", buf.getvalue().encode())
+    return out_dir / "metrics.json", out_dir / "per_image.csv"
+
+
+# ---------------------------------------------------------------------------------------- pictures
+
+
+def _to_u8(img_chw_or_hwc: np.ndarray) -> np.ndarray:
+    a = np.asarray(img_chw_or_hwc)
+    if a.ndim == 3 and a.shape[0] == 3:
+        a = a.transpose(1, 2, 0)
+    return (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def colorize_depth(depth: np.ndarray, max_depth: float | None = None) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) uint8, near = bright (inverse depth, turbo colormap)."""
+    import cv2
+
+    inv = 1.0 / np.maximum(depth, 1e-3)
+    lo = 1.0 / (max_depth or max(float(np.percentile(depth, 95)), 1.0))
+    norm = np.clip((inv - lo) / max(inv.max() - lo, 1e-6), 0, 1)
+    return cv2.cvtColor(cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+
+
+def frame_grid(gt: np.ndarray, pred: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Rows = cameras; columns = ground truth | reconstruction | |error| x4 | rendered depth."""
+    rows = []
+    for k in range(gt.shape[0]):
+        g, p = _to_u8(gt[k]), _to_u8(pred[k])
+        err = _to_u8(np.clip(np.abs(gt[k] - pred[k]) * 4, 0, 1))
+        rows.append(np.concatenate([g, p, err, colorize_depth(depth[k])], axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def plane_pca(planes: list[np.ndarray], scale: int = 4) -> np.ndarray:
+    """3-colour PCA of the triplane features (paper Fig. 6): one projection fitted on all three planes,
+    images side by side: P_xy (x up = forward), P_xz, P_yz."""
+    flat = np.concatenate([p.reshape(p.shape[0], -1).T for p in planes], 0)  # (cells, D)
+    mu = flat.mean(0)
+    _, _, vt = np.linalg.svd(flat - mu, full_matrices=False)
+    comps = vt[:3]
+    imgs = []
+    lo = hi = None
+    proj_all = (flat - mu) @ comps.T
+    lo, hi = np.percentile(proj_all, 1, axis=0), np.percentile(proj_all, 99, axis=0)
+    for p in planes:
+        D, A, B = p.shape
+        proj = ((p.reshape(D, -1).T - mu) @ comps.T).reshape(A, B, 3)
+        img = np.clip((proj - lo) / np.maximum(hi - lo, 1e-6), 0, 1)
+        img = img[::-1]  # first axis (x or y) increases upwards in the picture
+        imgs.append(np.kron(img, np.ones((scale, scale, 1))))
+    h = max(i.shape[0] for i in imgs)
+    pad = [np.pad(i, ((0, h - i.shape[0]), (0, 4), (0, 0)), constant_values=1.0) for i in imgs]
+    return _to_u8(np.concatenate(pad, axis=1))
+
+
+def write_report(result: dict, pictures: list[dict], report_dir: Path) -> Path:
+    report_dir = Path(report_dir)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    items = []
+    for pic in pictures:
+        stem = f"{pic['scene']}_{pic['frame_index']:04d}_cams{pic['cam_set'].replace(',', '+')}_{pic['resolution']}"
+        grid = report_dir / f"{stem}_grid.png"
+        pca = report_dir / f"{stem}_planes_pca.png"
+        write_bytes_atomic(grid, encode_png(frame_grid(pic["gt"], pic["pred"], pic["depth"])))
+        write_bytes_atomic(pca, encode_png(plane_pca(pic["planes"])))
+        items.append((pic, grid.name, pca.name))
+    rows = "".join(
+        f"<tr><td>{html.escape(e['cam_set'])}</td><td>{e['resolution']}</td><td>{e['method']}</td>"
+        f"<td>{fmt(e['psnr_mean'], 2)} ± {fmt(e['psnr_std'], 2)}</td><td>{fmt(e['ssim_mean'], 4)} ± {fmt(e['ssim_std'], 4)}</td>"
+        f"<td>{fmt(e.get('lpips_mean', float('nan')), 4)}</td><td>{e['frames']}</td></tr>"
+        for e in result["summary"]
+    )
+    figs = "".join(
+        f"<h3>{html.escape(p['scene'])} frame {p['frame_index']} · cameras {html.escape(p['cam_set'])} · {p['resolution']}</h3>"
+        f"<p>rows: {', '.join(html.escape(c) for c in p['cams'])}; columns: ground truth | reconstruction | "
+        f"|error| ×4 | rendered depth</p><img src='{g}'><p>triplane PCA (P_xy | P_xz | P_yz)</p><img src='{c}'>"
+        for p, g, c in items
+    )
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>tritool eval-recon</title>
+<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px}}
+img{{max-width:100%;image-rendering:pixelated}}</style></head><body>
+<h1>Reconstruction on split '{html.escape(result['split'])}'</h1>
+<p>scenes {html.escape(', '.join(result['scenes']))} ({result['frames']} frames); checkpoint {html.escape(Path(result['checkpoint']).name)}
+(sha256 {result['checkpoint_sha256'][:12]}); tritool {result['tritool_version']}</p>
+<table><tr><th>cameras</th><th>resolution</th><th>method</th><th>PSNR dB</th><th>SSIM</th><th>LPIPS</th><th>frames</th></tr>{rows}</table>
+<p>PSNR: {html.escape(result['metric_settings']['psnr'])}<br>SSIM: {html.escape(result['metric_settings']['ssim'])}</p>
+{figs}</body></html>"""
+    index = report_dir / "index.html"
+    write_bytes_atomic(index, page.encode())
+    return index

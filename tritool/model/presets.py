@@ -1,0 +1,263 @@
+"""Model configuration: one dataclass per part, composed into ModelConfig, with named presets.
+
+Presets:
+- `cpu-small`: trains on 2 CPU cores: 32 x 32 x 16 grid over a street-sized box (+-60 m, inner +-24 m),
+  D_f = 32, 64 x 96 images, SmallCNN (stride 4), pillar lifting.
+- `paper`: the paper's model (§4): 96 x 96 x 48 grid (GridSpec.paper()), D_f = 192, DINOv2-small,
+  2 sets = 4 attention layers, 320 x 512 images. Pillar lifting by default (the dense 442k-query grid
+  is `lifting.variant=grid`).
+
+The resolved config is a plain dict (config_to_dict) saved next to every checkpoint; config_from_dict
+restores it exactly. Overrides are "a.b=value" strings (value parsed as JSON when it parses, e.g.
+`fsq_levels=[8,5,5,5]`, `encoder.weights=null`, else taken as a string).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+
+from tritool.errors import TritoolError
+from tritool.geometry.grid import GridSpec
+
+from tritool.model.render import RenderConfig
+
+
+@dataclass
+class GridConfig:
+    """Triplane grid (SPEC §2) in GridSpec.scaled's terms; the paper values give GridSpec.paper()."""
+
+    sx: int = 96
+    sy: int = 96
+    sz: int = 48
+    extent_xy: float = 180.0  # metres to the box edge in x and y
+    inner_extent_xy: float = 36.0  # metres covered by the inner (fine) cells each side
+    inner_frac: float = 0.75  # fraction of each half-axis given to inner cells (S_in = 36 of 48)
+    z_lo: float = -3.0
+    z_mid: float = 15.0  # z inner/outer boundary (metres); 3/4 of the z cells lie below it
+    z_hi: float = 45.0
+
+    def to_spec(self) -> GridSpec:
+        return GridSpec.scaled(self.sx, self.sy, self.sz, extent_xy=self.extent_xy, inner_frac=self.inner_frac,
+                               inner_extent_xy=self.inner_extent_xy, z_lo=self.z_lo, z_mid=self.z_mid, z_hi=self.z_hi)
+
+
+@dataclass
+class EncoderConfig:
+    """ImageEnc (tritool.model.encoders.build_encoder)."""
+
+    backbone: str = "small_cnn"  # small_cnn | resnet18 | resnet50 | dinov2_small
+    out_channels: int = 32  # D_f of the feature maps (1x1 projection for pretrained backbones)
+    stride: int = 4  # small_cnn only: 4 or 8
+    width: int = 32  # small_cnn only: channels of the first stage
+    resnet_stage: int = 3  # resnet only: truncate after layer1..layer4 (stride 4/8/16/32)
+    weights: str | None = None  # None: from scratch; a local file; "cache": the torch hub cache
+    allow_download: bool = False
+
+
+@dataclass
+class LiftingConfig:
+    """Camera-aware lifting (tritool.model.lifting.TriplaneLifting)."""
+
+    variant: str = "pillar"  # grid (dense Sx*Sy*Sz queries) | pillar (plane queries)
+    dim: int = 32  # query width inside the attention layers
+    heads: int = 4
+    points: int = 2  # sampling offsets per reference point, per head
+    pillar_points: int = 4  # reference points along each pillar query's orthogonal axis
+    sets: int = 2  # per-image + cross-image attention pairs (2 sets = 4 attention layers)
+    ffn_dim: int = 64
+    pe_freqs: int = 6  # sinusoidal frequencies per axis (pi * 2^k); 2^pe_freqs >= cells per axis
+    offset_scale: float = 0.05  # sampling offsets unit, in normalised image coordinates
+    query_chunk: int = 4096  # queries processed together (bounds memory)
+    out_bias: float = 1.0  # output LayerNorm bias: planes start ~1 so their product is not ~0
+    out_gain: float = 0.5
+    checkpoint: bool = False  # recompute chunks in backward (activation memory ~ one chunk)
+
+
+@dataclass
+class ModelConfig:
+    name: str = "cpu-small"
+    grid: GridConfig = field(default_factory=GridConfig)
+    feat_dim: int = 32  # D_f of the triplane
+    image_hw: tuple[int, int] = (64, 96)  # training image size (H, W); K is rescaled to it
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    lifting: LiftingConfig = field(default_factory=LiftingConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    fsq_levels: list[int] | None = None  # FSQ after triplane creation (discrete tokens); None = continuous
+
+    def grid_spec(self) -> GridSpec:
+        return self.grid.to_spec()
+
+
+def _cpu_small() -> ModelConfig:
+    return ModelConfig(
+        name="cpu-small",
+        # The synthetic sample street spans about +-60 m: 12 inner cells each side at 2 m/cell (+-24 m),
+        # 4 outer cells at 9 m/cell; z: 12 cells of 1 m in [-3, 9], 4 of 4 m up to 25 m.
+        grid=GridConfig(sx=32, sy=32, sz=16, extent_xy=60.0, inner_extent_xy=24.0, inner_frac=0.75,
+                        z_lo=-3.0, z_mid=9.0, z_hi=25.0),
+        feat_dim=32,
+        image_hw=(64, 96),
+        encoder=EncoderConfig(backbone="small_cnn", out_channels=32, stride=4, width=32),
+        lifting=LiftingConfig(variant="pillar", dim=32, heads=4, points=2, pillar_points=4, sets=2, ffn_dim=64,
+                              pe_freqs=6, query_chunk=4096),
+        render=RenderConfig(),
+    )
+
+
+def _paper() -> ModelConfig:
+    return ModelConfig(
+        name="paper",
+        grid=GridConfig(),  # == GridSpec.paper()
+        feat_dim=192,
+        image_hw=(320, 512),
+        encoder=EncoderConfig(backbone="dinov2_small", out_channels=192),
+        lifting=LiftingConfig(variant="pillar", dim=192, heads=8, points=2, pillar_points=8, sets=2, ffn_dim=768,
+                              pe_freqs=7, query_chunk=8192),
+        render=RenderConfig(),
+    )
+
+
+PRESETS: dict[str, typing.Callable[[], ModelConfig]] = {"cpu-small": _cpu_small, "paper": _paper}
+
+
+def get_preset(name: str, overrides: list[str] | tuple[str, ...] = ()) -> ModelConfig:
+    """A fresh ModelConfig for a named preset, with "a.b=value" overrides applied."""
+    if name not in PRESETS:
+        raise TritoolError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return apply_overrides(PRESETS[name](), overrides)
+
+
+# --------------------------------------------------------------------------------------------- dict round trip
+
+
+def config_to_dict(cfg) -> dict:
+    """Dataclass tree -> JSON-ready dict (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_from_dict(d: dict, cls: type = ModelConfig):
+    """Inverse of config_to_dict: rebuilds the dataclass tree, coercing lists back to tuples where the
+    field is a tuple. Unknown keys raise TritoolError (a stale or foreign config should not load silently);
+    missing keys take the dataclass defaults."""
+    return _build(cls, d, where=cls.__name__)
+
+
+def _build(cls, d, where: str):
+    if not isinstance(d, dict):
+        raise TritoolError(f"expected an object for {cls.__name__}, got {type(d).__name__}", where=where)
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise TritoolError(f"unknown config keys {unknown}; known: {sorted(names)}", where=where)
+    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}") for k, v in d.items()}
+    return cls(**kwargs)
+
+
+def _coerce(tp, value, where: str):
+    """value (JSON-typed) -> the annotated type tp."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        errors = []
+        for a in inner:
+            try:
+                return _coerce(a, value, where)
+            except TritoolError as e:
+                errors.append(e.message)
+        raise TritoolError(f"{value!r} fits none of {inner}: {errors}", where=where)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, where)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise TritoolError(f"expected {len(args)} values, got {value!r}", where=where)
+        return tuple(_coerce(a, v, where) for a, v in zip(args, value))
+    if origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise TritoolError(f"expected a list, got {value!r}", where=where)
+        return [_coerce(args[0], v, where) for v in value]
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise TritoolError(f"expected true/false, got {value!r}", where=where)
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise TritoolError(f"expected an integer, got {value!r}", where=where)
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise TritoolError(f"expected a number, got {value!r}", where=where)
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise TritoolError(f"expected a string, got {value!r}", where=where)
+    return value
+
+
+# --------------------------------------------------------------------------------------------- overrides
+
+
+def apply_overrides(cfg, overrides) -> typing.Any:
+    """Copy of cfg with "a.b=value" overrides applied in order. Values parse as JSON when they can
+    (numbers, true/false, null, lists), else as plain strings; `none`/`None` also mean null."""
+    d = config_to_dict(cfg)
+    for item in overrides:
+        if "=" not in item:
+            raise TritoolError(f"override {item!r} is not of the form a.b=value")
+        key, raw = item.split("=", 1)
+        path = key.strip().split(".")
+        node = d
+        for part in path[:-1]:
+            if not isinstance(node, dict) or part not in node or not isinstance(node[part], dict):
+                raise TritoolError(f"override {item!r}: no config section {part!r}")
+            node = node[part]
+        if path[-1] not in node:
+            raise TritoolError(f"override {item!r}: unknown key {path[-1]!r}; known: {sorted(node)}")
+        node[path[-1]] = _parse_value(raw.strip())
+    return config_from_dict(d, type(cfg))
+
+
+def _parse_value(raw: str):
+    if raw in ("none", "None"):
+        return None
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
+# --------------------------------------------------------------------------------------------- sizes
+
+
+def parameter_counts(model_or_cfg) -> dict[str, int]:
+    """Parameter counts per part of a TriplaneAutoencoder (or of the one a ModelConfig builds):
+    encoder, lifting, renderer (decoder + background), fsq, total. A part the model lacks counts 0;
+    the renderer counts None when tritool.model.render cannot be imported (cfg input only)."""
+    from tritool.model.autoencoder import TriplaneAutoencoder
+
+    renderer_missing = False
+    if isinstance(model_or_cfg, ModelConfig):
+        try:
+            model = TriplaneAutoencoder(model_or_cfg)
+        except ImportError:
+            model = TriplaneAutoencoder(model_or_cfg, with_renderer=False)
+            renderer_missing = True
+    else:
+        model = model_or_cfg
+    counts: dict[str, int | None] = {}
+    for part in ("encoder", "lifting", "renderer", "fsq"):
+        m = getattr(model, part, None)
+        counts[part] = 0 if m is None else sum(p.numel() for p in m.parameters())
+    if renderer_missing:
+        counts["renderer"] = None
+    counts["total"] = sum(p.numel() for p in model.parameters())
+    return counts
