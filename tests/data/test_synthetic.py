@@ -346,7 +346,7 @@ def test_generation_and_writing_are_byte_identical(tmp_path):
 
 
 def test_write_sample_data_small_and_refuses_foreign_folders(tmp_path):
-    kw = dict(n_frames=1, image_hw=(16, 24), scenes=(("synth-0000", 0), ("synth-0001", 1)))
+    kw = dict(n_frames=1, image_hw=(16, 24), scenes=(("synth-0000", 0), ("synth-0001", 1)), workers=1)
     s1 = write_sample_data(tmp_path / "sd", **kw)
     first = _tree(tmp_path / "sd")
     s2 = write_sample_data(tmp_path / "sd", **kw)  # rewrites its own folder
@@ -358,3 +358,29 @@ def test_write_sample_data_small_and_refuses_foreign_folders(tmp_path):
     with pytest.raises(TritoolError):
         write_sample_data(tmp_path / "other", **kw)
     assert (tmp_path / "other" / "nuscenes" / "keep.txt").exists()
+
+
+def test_each_image_is_rendered_from_the_pose_at_its_own_timestamp():
+    """A wall behind the ego: every wall pixel of CAM_REAR (fired 20 ms after the frame, ~0.2 m further on),
+    lifted with its depth PNG, T_ego_cam and its own T_world_ego, lands on the wall face (PNG depth 1 cm)."""
+    base = make_scene(4, empty=True)
+    T_road_ego0 = base.trajectory.T_road_ego(0.0)
+    c_road = T_road_ego0[:3, :3] @ np.array([-15.0, 0.0, 5.0]) + T_road_ego0[:3, 3]
+    wall = Box("building", tuple(c_road), (1.0, 60.0, 10.0), yaw_of(T_road_ego0), (0.6, 0.6, 0.6),
+               dict(floor_h=3.0, win_spacing=3.0, win_w_frac=0.5, win_h_frac=0.5, glass=(0.2, 0.2, 0.3),
+                    lit_prob=0.0, roof=(0.3, 0.3, 0.3), shop=False))
+    spec = base.with_objects([wall])
+    frames = generate_scene(4, n_frames=2, image_hw=(80, 128), cameras=["CAM_REAR"], spec=spec)
+    T_road_world = invert_T(spec.trajectory.T_world_road)
+    for f in frames:
+        c = f.cameras[0]
+        assert c.timestamp_ns == f.timestamp_ns + 20_000_000
+        d = decode_depth(c.depth_bytes, c.depth_scale).astype(np.float64)
+        vv, uu = np.nonzero(d > 0)
+        p_ego = unproject(c.K, c.T_ego_cam, np.stack([uu, vv], -1).astype(np.float64), d[vv, uu])
+        high = p_ego[:, 2] > 0.5  # above the ground: the wall
+        assert high.sum() > 500
+        p_world = p_ego[high] @ c.T_world_ego[:3, :3].T + c.T_world_ego[:3, 3]
+        p_road = p_world @ T_road_world[:3, :3].T + T_road_world[:3, 3]
+        p_wall = (p_road - np.asarray(wall.center)) @ wall.R  # wall-local; the face towards the ego is x = +0.5
+        assert np.abs(p_wall[:, 0] - 0.5).max() < 0.01

@@ -116,10 +116,15 @@ def row_to_frame(row: dict, source_ref: str = "") -> Frame:
 
 
 class ShardWriter:
-    """Writes one unit's frames into size-limited shards `<stem>-NNNNN.arrow` (temp name + rename)."""
+    """Writes one unit's rows into size-limited shards `<stem>-NNNNN.arrow` (temp name + rename).
 
-    def __init__(self, out_dir: Path, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES):
+    Frames by default; token export passes its own schema and row function."""
+
+    def __init__(self, out_dir: Path, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES,
+                 schema: pa.Schema = FRAME_SCHEMA, to_row=frame_to_row):
         self.out_dir = Path(out_dir)
+        self.schema = schema
+        self.to_row = to_row
         self.stem = safe_name(unit)
         self.max_bytes = max_bytes
         self.shards: list[dict] = []
@@ -135,14 +140,14 @@ class ShardWriter:
         self._tmp = self._ctx.__enter__()
         self._path = path
         self._sink = pa.OSFile(str(self._tmp), "wb")
-        self._writer = pa.ipc.new_file(self._sink, FRAME_SCHEMA)
+        self._writer = pa.ipc.new_file(self._sink, self.schema)
         self._rows = self._bytes = 0
         self._scenes = []
 
-    def write(self, frame: Frame) -> None:
+    def write(self, frame) -> None:
         if self._writer is None:
             self._open()
-        batch = pa.RecordBatch.from_pylist([frame_to_row(frame)], schema=FRAME_SCHEMA)
+        batch = pa.RecordBatch.from_pylist([self.to_row(frame)], schema=self.schema)
         self._writer.write_batch(batch)
         self._rows += 1
         self._bytes += batch.nbytes
@@ -401,6 +406,10 @@ class ShardSet:
     def refs(self, split: str | None = None, scenes: list[str] | None = None) -> list[RowRef]:
         keep = set(scenes) if scenes is not None else set(self.scenes(split))
         return [r for r in self.index() if r.scene in keep]
+
+    def read_columns(self, ref: RowRef, columns: list[str]) -> dict:
+        """Only some columns of a row (e.g. poses for trajectories) without touching the image bytes."""
+        return self._reader(ref.shard).get_batch(ref.batch).select(columns).to_pylist()[0]
 
     def read_row(self, ref: RowRef) -> dict:
         return self._reader(ref.shard).get_batch(ref.batch).to_pylist()[0]

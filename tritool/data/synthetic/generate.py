@@ -11,7 +11,10 @@ pose at its own timestamp, which is also its `CameraImage.T_world_ego`. All time
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 import shutil
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
@@ -112,9 +115,27 @@ def generate_sample_scenes(
     image_hw: tuple[int, int] = DEFAULT_IMAGE_HW,
     scenes: Sequence[tuple[str, int]] = SAMPLE_SCENES,
     jpeg_quality: int = SAMPLE_JPEG_QUALITY,
+    workers: int | None = 1,
 ) -> dict[str, list[Frame]]:
-    """The bundled scenes as {name: frames}; other layouts (MCAP, Waymo v2) can reuse one of them."""
-    return {name: generate_scene(seed, name, n_frames, image_hw, jpeg_quality=jpeg_quality) for name, seed in scenes}
+    """The bundled scenes as {name: frames}; other layouts (MCAP, Waymo v2) can reuse one of them.
+
+    workers > 1 renders scenes in parallel processes (None: one per scene, at most the CPU count); the
+    output does not depend on it.
+    """
+    jobs = [(seed, name, n_frames, tuple(image_hw), jpeg_quality) for name, seed in scenes]
+    if workers is None:
+        workers = min(len(jobs), os.cpu_count() or 1)
+    if workers <= 1 or len(jobs) <= 1:
+        return {job[1]: _generate_job(job) for job in jobs}
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+        results = list(pool.map(_generate_job, jobs))
+    return {job[1]: frames for job, frames in zip(jobs, results)}
+
+
+def _generate_job(job) -> list[Frame]:
+    seed, name, n_frames, image_hw, jpeg_quality = job
+    return generate_scene(seed, name, n_frames, image_hw, jpeg_quality=jpeg_quality)
 
 
 _MARKER = ".tritool-synthetic"
@@ -138,17 +159,19 @@ def write_sample_data(
     scenes: Sequence[tuple[str, int]] = SAMPLE_SCENES,
     jpeg_quality: int = SAMPLE_JPEG_QUALITY,
     frames_by_scene: dict[str, list[Frame]] | None = None,
+    workers: int | None = None,
 ) -> dict:
     """Write the sample set's nuScenes copy to `<out_dir>/nuscenes/` (byte-identical on every run).
 
     Returns a summary: {"nuscenes": {path, scenes, frames, images, files, bytes}, "held_out_scene": ...}.
-    Pass `frames_by_scene` to reuse frames already generated (e.g. for further layouts).
+    Pass `frames_by_scene` to reuse frames already generated (e.g. for further layouts); `workers` as in
+    `generate_sample_scenes` (default: one process per scene, at most the CPU count).
     """
     from .nuscenes_writer import write_nuscenes
 
     out_dir = Path(out_dir)
     if frames_by_scene is None:
-        frames_by_scene = generate_sample_scenes(n_frames, image_hw, scenes, jpeg_quality)
+        frames_by_scene = generate_sample_scenes(n_frames, image_hw, scenes, jpeg_quality, workers)
     nus = out_dir / "nuscenes"
     _clear_ours(nus)
     info = write_nuscenes(frames_by_scene, nus)

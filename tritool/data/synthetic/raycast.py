@@ -62,7 +62,10 @@ def _fbm(x, y, seed: int, freq: float, octaves: int, fp) -> np.ndarray:
     for o in range(octaves):
         f = freq * (2.0**o)
         w = np.clip(1.5 - 2.0 * fp * f, 0.0, 1.0)
-        total += amp * (0.5 + w * (_value_noise(x * f, y * f, seed + 101 * o) - 0.5))
+        if np.any(w > 0):
+            total += amp * (0.5 + w * (_value_noise(x * f, y * f, seed + 101 * o) - 0.5))
+        else:
+            total += amp * 0.5
         amp_sum += amp
         amp *= 0.5
     return total / amp_sum
@@ -122,53 +125,55 @@ def ground_color(scene: SceneSpec, p: np.ndarray, d: np.ndarray, dist: np.ndarra
     fp_s = np.hypot(fp_along * np.sqrt(np.clip(1 - c_l**2, 0, 1)), fp_perp * c_l)
     fp_iso = np.sqrt(fp_l * fp_s)
     seed = scene.tex_seed
-
-    # asphalt everywhere first
-    n1 = _fbm(x, y, seed + 1, 0.7, 5, fp_iso)
-    col = np.asarray(scene.asphalt) * (0.80 + 0.40 * n1)[:, None]
-    # tar patches / wear in the wheel tracks
-    col = col * (1.0 - 0.10 * _fbm(x, y, seed + 2, 0.08, 2, fp_iso))[:, None]
-
-    white = np.array([0.88, 0.88, 0.86])
-    yellow = np.array([0.90, 0.72, 0.15])
-    hl = road.lanes_half_width
-    lw = road.lane_width
-    # edge lines (solid, between the lanes and the parking strips)
-    m = _cover(al - (hl - 0.1), 0.075, fp_l)
-    # lane dividers: dashed white (3 m on, 6 m off) between same-direction lanes
-    for j in range(1, road.n_lanes // 2):
-        lat = _cover(al - j * lw, 0.075, fp_l)
-        dash = _stripes(s, 9.0, 1.5, 1.5, fp_s)
-        m = np.maximum(m, lat * dash)
-    col = _mix(col, white, m * 0.92)
-    # centre: double yellow
-    cy = np.maximum(_cover(l - 0.14, 0.06, fp_l), _cover(l + 0.14, 0.06, fp_l))
-    col = _mix(col, yellow, cy * 0.9)
-    # parking bay ticks
-    tick = _cover(al - (hl + road.parking_width / 2), road.parking_width / 2, fp_l) * _stripes(s, 6.0, 0.0, 0.06, fp_s)
-    col = _mix(col, white, tick * 0.7)
-
-    # curb
-    hw = road.half_width
-    in_curb = _cover(al - (hw + road.curb_width / 2), road.curb_width / 2, fp_l)
-    curb = np.array([0.72, 0.72, 0.70]) * (0.9 + 0.2 * _fbm(x, y, seed + 3, 2.0, 2, fp_iso))[:, None]
-    if scene.curb_paint:
-        red = _stripes(s, 2.0, 0.5, 0.5, fp_s)
-        curb = _mix(curb, (0.70, 0.12, 0.10), red)
-    # sidewalk slabs (1.5 m grid of dark joints)
+    hl, lw, hw = road.lanes_half_width, road.lane_width, road.half_width
     sw_c = hw + road.curb_width + road.sidewalk_width / 2
-    in_sw = _cover(al - sw_c, road.sidewalk_width / 2, fp_l)
-    sw = np.asarray(scene.sidewalk) * (0.88 + 0.24 * _fbm(x, y, seed + 4, 1.5, 3, fp_iso))[:, None]
-    joints = np.maximum(_stripes(s, 1.5, 0.0, 0.02, fp_s), _stripes(al, 1.5, sw_c, 0.02, fp_l))
-    sw = sw * (1.0 - 0.35 * joints)[:, None]
-    # verge beyond the sidewalk: grass / dirt mix
-    in_verge = np.clip((al - road.sidewalk_outer) / np.maximum(fp_l, 1e-6) + 0.5, 0.0, 1.0)
-    mix = np.clip((_fbm(x, y, seed + 5, 0.15, 3, fp_iso) - 0.35) * 3.0, 0.0, 1.0)
-    verge = _mix(np.asarray(scene.verge), scene.verge2, mix) * (0.8 + 0.4 * _fbm(x, y, seed + 6, 3.0, 3, fp_iso))[:, None]
 
-    col = _mix(col, curb, in_curb)
-    col = _mix(col, sw, in_sw)
-    col = _mix(col, verge, in_verge)
+    # layer weights across the road (box-filtered, they sum to 1): asphalt | curb | sidewalk | verge
+    w_curb = _cover(al - (hw + road.curb_width / 2), road.curb_width / 2, fp_l)
+    w_sw = _cover(al - sw_c, road.sidewalk_width / 2, fp_l)
+    w_verge = np.clip((al - road.sidewalk_outer) / np.maximum(fp_l, 1e-6) + 0.5, 0.0, 1.0)
+    w_road = np.clip(1.0 - w_curb - w_sw - w_verge, 0.0, 1.0)
+    col = np.zeros((len(x), 3))
+
+    def layer(weight, fn):
+        i = np.flatnonzero(weight > 0)
+        if i.size:
+            col[i] += weight[i, None] * fn(i)
+
+    def asphalt(i):
+        xi, yi, fi, si, ali, li = x[i], y[i], fp_iso[i], s[i], al[i], l[i]
+        c = np.asarray(scene.asphalt) * (0.80 + 0.40 * _fbm(xi, yi, seed + 1, 0.7, 5, fi))[:, None]
+        c = c * (1.0 - 0.10 * _fbm(xi, yi, seed + 2, 0.08, 2, fi))[:, None]  # tar patches / wear
+        fl, fs = fp_l[i], fp_s[i]
+        m = _cover(ali - (hl - 0.1), 0.075, fl)  # solid edge lines between the lanes and the parking strips
+        for j in range(1, road.n_lanes // 2):  # dashed white dividers (3 m on, 6 m off)
+            m = np.maximum(m, _cover(ali - j * lw, 0.075, fl) * _stripes(si, 9.0, 1.5, 1.5, fs))
+        c = _mix(c, (0.88, 0.88, 0.86), m * 0.92)
+        yel = np.maximum(_cover(li - 0.14, 0.06, fl), _cover(li + 0.14, 0.06, fl))  # double yellow centre
+        c = _mix(c, (0.90, 0.72, 0.15), yel * 0.9)
+        tick = _cover(ali - (hl + road.parking_width / 2), road.parking_width / 2, fl) * _stripes(si, 6.0, 0.0, 0.06, fs)
+        return _mix(c, (0.88, 0.88, 0.86), tick * 0.7)  # parking bay ticks
+
+    def curb(i):
+        c = np.array([0.72, 0.72, 0.70]) * (0.9 + 0.2 * _fbm(x[i], y[i], seed + 3, 2.0, 2, fp_iso[i]))[:, None]
+        if scene.curb_paint:
+            c = _mix(c, (0.70, 0.12, 0.10), _stripes(s[i], 2.0, 0.5, 0.5, fp_s[i]))
+        return c
+
+    def sidewalk(i):  # slabs: a 1.5 m grid of dark joints
+        c = np.asarray(scene.sidewalk) * (0.88 + 0.24 * _fbm(x[i], y[i], seed + 4, 1.5, 3, fp_iso[i]))[:, None]
+        joints = np.maximum(_stripes(s[i], 1.5, 0.0, 0.02, fp_s[i]), _stripes(al[i], 1.5, sw_c, 0.02, fp_l[i]))
+        return c * (1.0 - 0.35 * joints)[:, None]
+
+    def verge(i):  # grass / dirt mix
+        xi, yi, fi = x[i], y[i], fp_iso[i]
+        mix = np.clip((_fbm(xi, yi, seed + 5, 0.15, 3, fi) - 0.35) * 3.0, 0.0, 1.0)
+        return _mix(np.asarray(scene.verge), scene.verge2, mix) * (0.8 + 0.4 * _fbm(xi, yi, seed + 6, 3.0, 3, fi))[:, None]
+
+    layer(w_road, asphalt)
+    layer(w_curb, curb)
+    layer(w_sw, sidewalk)
+    layer(w_verge, verge)
     return col
 
 

@@ -1,0 +1,77 @@
+"""`tritool tokens-info` and `tritool export-tokens`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from tritool.cli.common import console, out, progress, user_errors
+from tritool.errors import TritoolError
+
+
+def _triple(text: str, what: str) -> tuple[int, int, int]:
+    try:
+        vals = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise TritoolError(f"{what} must be three integers like 8,8,8, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def tokens_info_cmd(
+    patch: str = typer.Option("8,8,8", help="p_x,p_y,p_z"),
+    halfplane: bool = typer.Option(False, "--halfplane", help="Drop the x<0 half of P_xy and P_xz (front cameras)."),
+    cams: int = typer.Option(4, help="Cameras per timestep (for tokens per image and the patch baseline)."),
+    grid: str = typer.Option("96,96,48", help="S_x,S_y,S_z (the paper's grid by default)."),
+):
+    """Token budget of a triplane: per plane, per timestep, per image, against 160 patch tokens per image."""
+    from tritool.tokens.budget import token_budget
+
+    with user_errors():
+        b = token_budget(_triple(grid, "--grid"), _triple(patch, "--patch"), halfplane, cams)
+        t = Table(title=f"grid {grid}, patch {patch}{', halfplane' if halfplane else ''}, {cams} cameras")
+        t.add_column("")
+        t.add_column("tokens", justify="right")
+        for p, n in b["per_plane"].items():
+            t.add_row(f"P_{p}", str(n))
+        t.add_row("per timestep", str(b["per_timestep"]), style="bold")
+        t.add_row("per image", f"{b['per_image']:g}")
+        t.add_row("patch baseline per timestep", f"{b['baseline_per_timestep']} ({b['baseline_per_image']}/image)")
+        t.add_row("fewer than baseline", f"{100 * b['fewer_than_baseline']:.1f}%")
+        out.print(t)
+
+
+def export_cmd(
+    run_dir: Path = typer.Argument(..., help="Run directory from tritool fit."),
+    data: Path = typer.Option(..., "--data", help="Shards directory."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Token shards directory."),
+    patch: str = typer.Option("8,8,8", help="p_x,p_y,p_z (chosen at export time; no retraining)."),
+    halfplane: bool = typer.Option(False, "--halfplane"),
+    mode: str = typer.Option("continuous", help="continuous (patch features) | discrete (FSQ indices)."),
+    dtype: str = typer.Option("float16", help="continuous values: float16 | float32."),
+    cams: str = typer.Option("all", help="Cameras fed to the encoder: a count, all, or names."),
+    split: str = typer.Option("all", help="all | train | val."),
+    past_s: float = typer.Option(1.0, help="Seconds of past ego trajectory per row."),
+    future_s: float = typer.Option(5.0, help="Seconds of future ego trajectory per row."),
+    workers: int = typer.Option(1),
+    part: str = typer.Option("1/1", help="K/N slice of the scenes (one per machine)."),
+    device: str = typer.Option("cpu"),
+):
+    """Encode every frame into a triplane and write token shards + tokens_manifest.json."""
+    from tritool.data.ingest import parse_part
+    from tritool.tokens.export import ExportOptions, export_tokens
+
+    with user_errors():
+        opts = ExportOptions(patch=_triple(patch, "--patch"), halfplane=halfplane, mode=mode, dtype=dtype, cams=cams,
+                             split=split, past_s=past_s, future_s=future_s, workers=workers, part=parse_part(part),
+                             device=device)
+        with progress() as bar:
+            task = bar.add_task("export", total=None, info="")
+            m = export_tokens(run_dir, data, out_dir, opts,
+                              lambda u, d, t: bar.update(task, completed=d, total=t, info="" if u == "skip" else u))
+        console.print(f"wrote {m['totals']['frames']} frames x {m['totals']['tokens_per_frame']} tokens "
+                      f"({mode}, patch {patch}{', halfplane' if halfplane else ''}) in {m['totals']['shards']} shards -> {out_dir}")

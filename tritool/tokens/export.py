@@ -1,0 +1,237 @@
+"""`tritool export-tokens`: shards + trained run -> token shards (Arrow IPC) + tokens_manifest.json.
+
+One unit per scene (ego trajectories need the whole scene), resumable through part records exactly as
+ingest is, written with the same ShardWriter (temp name + rename, manifest last).
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from tritool import __version__
+from tritool.atomic import remove_stale_tmp, write_json_atomic
+from tritool.data.dataset import load_view, resolve_cameras
+from tritool.data.shards import ShardSet, ShardWriter, manifest_hash, read_part, sha256_file, write_part
+from tritool.errors import TritoolError
+from tritool.tokens.budget import PLANES
+from tritool.tokens.patchify import TokenLayout, patchify_plane, patchify_triplane
+from tritool.tokens.trajectory import frame_rate_hz, relative_trajectory
+
+TOKENS_FORMAT = "tritool-tokens"
+TOKENS_VERSION = 1
+TOKENS_MANIFEST = "tokens_manifest.json"
+
+
+@dataclass
+class ExportOptions:
+    patch: tuple[int, int, int] = (8, 8, 8)
+    halfplane: bool = False
+    mode: str = "continuous"  # continuous | discrete
+    dtype: str = "float16"  # continuous token values: float16 | float32
+    cams: str = "all"
+    split: str = "all"
+    past_s: float = 1.0
+    future_s: float = 5.0
+    workers: int = 1
+    part: tuple[int, int] = (1, 1)
+    device: str = "cpu"
+    command: str = field(default_factory=lambda: shlex.join(["tritool", *sys.argv[1:]]))
+
+
+def token_schema(layout: TokenLayout, mode: str, dtype: str, steps: int) -> pa.Schema:
+    value = pa.float16() if dtype == "float16" else pa.float32()
+    fields = [
+        pa.field("scene", pa.string(), nullable=False),
+        pa.field("frame_index", pa.int32(), nullable=False),
+        pa.field("timestamp_ns", pa.int64(), nullable=False),
+        pa.field("T_world_ego", pa.list_(pa.float64(), 16), nullable=False),
+        pa.field("cameras", pa.list_(pa.string()), nullable=False),
+    ]
+    counts = layout.counts()
+    for p in PLANES:
+        if mode == "continuous":
+            fields.append(pa.field(f"tokens_{p}", pa.list_(value, counts[p] * layout.feature_dim(p)), nullable=False))
+        else:
+            _, _, _, pi, pj = layout.plane(p)
+            fields.append(pa.field(f"codes_{p}", pa.list_(pa.int32(), counts[p] * pi * pj), nullable=False))
+    fields += [
+        pa.field("traj_xy", pa.list_(pa.float64(), 2 * steps), nullable=False),
+        pa.field("traj_yaw", pa.list_(pa.float64(), steps), nullable=False),
+        pa.field("traj_valid", pa.list_(pa.bool_(), steps), nullable=False),
+    ]
+    return pa.schema(fields, metadata={"format": TOKENS_FORMAT, "format_version": str(TOKENS_VERSION)})
+
+
+@dataclass
+class TokenRow:
+    scene: str
+    values: dict
+
+
+def _to_row(r: TokenRow) -> dict:
+    return r.values
+
+
+def _steps(rate_hz: float, opts: ExportOptions) -> tuple[int, int]:
+    return int(round(opts.past_s * rate_hz)), int(round(opts.future_s * rate_hz))
+
+
+def export_scene(run_dir: Path, data: Path, scene: str, out_dir: Path, opts: ExportOptions,
+                 steps: tuple[int, int]) -> dict:
+    from tritool.engine.train import load_model
+
+    model, cfg, _ = load_model(run_dir, opts.device)
+    if opts.mode == "discrete" and model.fsq is None:
+        raise TritoolError("--mode discrete needs a model trained with FSQ (tritool fit --fsq-levels 8,5,5,5)", run_dir)
+    ds = ShardSet(data)
+    cams = resolve_cameras(ds.camera_names, opts.cams)
+    refs = sorted(ds.refs(scenes=[scene]), key=lambda r: r.frame_index)
+    poses = np.stack([np.asarray(ds.read_columns(r, ["T_world_ego"])["T_world_ego"]).reshape(4, 4) for r in refs])
+    past, future = steps
+    layout = TokenLayout(model.grid_spec.shape, opts.patch, opts.halfplane, cfg.model.feat_dim)
+    schema = token_schema(layout, opts.mode, opts.dtype, past + 1 + future)
+    writer = ShardWriter(out_dir, f"tokens-{scene}", schema=schema, to_row=_to_row)
+    try:
+        for i, ref in enumerate(refs):
+            frame = ds.read_frame(ref)
+            by = {c.name: c for c in frame.cameras}
+            views = [load_view(by[c], tuple(cfg.model.image_hw)) for c in cams]
+            images = torch.stack([v[0] for v in views])[None].to(opts.device)
+            K = torch.stack([v[1] for v in views])[None].to(opts.device)
+            T = torch.stack([torch.from_numpy(np.asarray(by[c].T_ego_cam)).float() for c in cams])[None].to(opts.device)
+            with torch.no_grad():
+                planes, codes = model.encode_with_codes(images, K, T)
+            tr = relative_trajectory(poses, i, past, future)
+            values = {"scene": scene, "frame_index": frame.frame_index, "timestamp_ns": frame.timestamp_ns,
+                      "T_world_ego": frame.T_world_ego.reshape(-1).tolist(), "cameras": cams,
+                      "traj_xy": tr["xy"].reshape(-1).tolist(), "traj_yaw": tr["yaw"].tolist(),
+                      "traj_valid": tr["valid"].tolist()}
+            if opts.mode == "continuous":
+                toks = patchify_triplane(planes, layout)
+                np_dtype = np.float16 if opts.dtype == "float16" else np.float32
+                for p in PLANES:
+                    values[f"tokens_{p}"] = pa.array(toks[p][0].cpu().numpy().astype(np_dtype).reshape(-1))
+            else:
+                for p, c in zip(PLANES, codes):
+                    row0, rows, _, pi, pj = layout.plane(p)
+                    idx = patchify_plane(c[:, None].float(), pi, pj, row0, rows)  # (1, L, pi*pj), exact ints
+                    values[f"codes_{p}"] = idx[0].reshape(-1).to(torch.int32).tolist()
+            writer.write(TokenRow(scene, values))
+        shards = writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    record = {"unit": f"tokens-{scene}", "shards": shards,
+              "scenes": [{"name": scene, "frames": len(refs), "t_start_ns": 0, "t_end_ns": 0}],
+              "rig": None, "skipped": []}
+    write_part(out_dir, record)
+    return record
+
+
+def _export_worker(args):
+    return export_scene(*args)
+
+
+def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
+                  progress: Callable[[str, int, int], None] | None = None) -> dict:
+    from tritool.data.ingest import select_part
+    from tritool.data.sources.base import Unit
+    from tritool.engine.train import load_model
+
+    model, cfg, ckpt = load_model(run_dir, "cpu")
+    layout = TokenLayout(model.grid_spec.shape, tuple(opts.patch), opts.halfplane, cfg.model.feat_dim)
+    layout.counts()  # raises a clear error now for a patch size that does not divide a plane
+    if opts.mode not in ("continuous", "discrete"):
+        raise TritoolError(f"--mode must be continuous or discrete, got {opts.mode!r}")
+    if opts.mode == "discrete" and model.fsq is None:
+        raise TritoolError("--mode discrete needs a model trained with FSQ (tritool fit --fsq-levels 8,5,5,5)", run_dir)
+    if opts.dtype not in ("float16", "float32"):
+        raise TritoolError(f"--dtype must be float16 or float32, got {opts.dtype!r}")
+    ds = ShardSet(data)
+    for i in range(len(ds.manifest["shards"])):
+        if not ds.shard_path(i).exists():
+            raise TritoolError("source shard listed in the manifest is missing", ds.shard_path(i))
+    cams = resolve_cameras(ds.camera_names, opts.cams)
+    scenes = ds.scenes(None if opts.split == "all" else opts.split)
+    if not scenes:
+        raise TritoolError(f"split {opts.split!r} has no scenes", data)
+    rates = {}
+    for s in scenes:
+        ts = [r for r in ds.refs(scenes=[s])]
+        rates[s] = frame_rate_hz([ds.read_columns(r, ["timestamp_ns"])["timestamp_ns"] for r in ts])
+    # One trajectory length for the whole export (fixed-size columns): from the median source rate.
+    steps = _steps(float(np.median([r for r in rates.values() if r > 0] or [0.0])), opts)
+    units = select_part([Unit(id=s, scenes=(s,)) for s in scenes], opts.part)
+    out_dir = Path(out_dir)
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_tmp(out_dir)
+    records = {}
+    todo = []
+    for u in units:
+        rec = read_part(out_dir, f"tokens-{u.id}")
+        if rec is not None:
+            records[u.id] = rec
+        else:
+            todo.append(u)
+    done = len(records)
+    if progress:
+        progress("skip", done, len(units))
+    try:
+        if opts.workers <= 1 or len(todo) <= 1:
+            for u in todo:
+                records[u.id] = export_scene(run_dir, data, u.id, out_dir, opts, steps)
+                done += 1
+                if progress:
+                    progress(u.id, done, len(units))
+        else:
+            with ProcessPoolExecutor(max_workers=opts.workers) as pool:
+                futs = {pool.submit(_export_worker, (run_dir, data, u.id, out_dir, opts, steps)): u for u in todo}
+                for f in as_completed(futs):
+                    records[futs[f].id] = f.result()
+                    done += 1
+                    if progress:
+                        progress(futs[f].id, done, len(units))
+    except BaseException:
+        if created and not records:
+            import shutil
+
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+    shards = [s for u in units for s in records[u.id]["shards"]]
+    past, future = steps
+    manifest = {
+        "format": TOKENS_FORMAT,
+        "format_version": TOKENS_VERSION,
+        "tritool_version": __version__,
+        "command": opts.command,
+        "mode": opts.mode,
+        "dtype": opts.dtype if opts.mode == "continuous" else "int32",
+        "layout": layout.to_dict(),
+        "fsq": model.fsq.describe() if (opts.mode == "discrete" and model.fsq is not None) else None,
+        "cameras": cams,
+        "checkpoint": str(ckpt),
+        "checkpoint_sha256": sha256_file(ckpt),
+        "source": str(data),
+        "source_manifest_sha256": manifest_hash(Path(data)),
+        "split": opts.split,
+        "part": f"{opts.part[0]}/{opts.part[1]}",
+        "trajectory": {"frame": "ego frame of the current frame (x forward, y left), metres / radians",
+                       "rate_hz": {s: rates[s] for s in scenes}, "past_steps": past, "future_steps": future,
+                       "index": "k = step offset + past_steps; traj_xy is (steps, 2) row-major"},
+        "scenes": [records[u.id]["scenes"][0] for u in units],
+        "shards": shards,
+        "totals": {"frames": sum(s["rows"] for s in shards), "shards": len(shards),
+                   "tokens_per_frame": sum(layout.counts().values())},
+    }
+    write_json_atomic(out_dir / TOKENS_MANIFEST, manifest)
+    return manifest
