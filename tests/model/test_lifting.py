@@ -91,8 +91,13 @@ def test_visibility_is_per_batch_item():
     assert not torch.equal(geo.visible[0], geo.visible[1])  # the items really differ
     # Pairs are (b, n, q) rows of queries with at least one visible reference point, in order.
     seen = geo.visible.any(-1)
-    assert geo.pairs.shape[0] == int(seen.sum()) and sum(geo.group_sizes) == geo.pairs.shape[0]
+    assert geo.pairs.shape[0] == int(seen.sum())
     assert bool(seen[geo.pairs[:, 0], geo.pairs[:, 1], geo.pairs[:, 2]].all())
+    # Anchors are exactly the visible (pair, reference point) entries, counted per (b, n).
+    b, n, q = geo.pairs[geo.anchors[:, 0]].unbind(-1)
+    assert int(geo.visible.sum()) == geo.anchors.shape[0] == sum(geo.anchor_group_sizes)
+    assert bool(geo.visible[b, n, q, geo.anchors[:, 1]].all())
+    assert geo.anchor_group_sizes == geo.visible.flatten(0, 1).flatten(1).sum(-1).tolist()
 
 
 # ------------------------------------------------------------------------------------------ pure pieces

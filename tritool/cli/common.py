@@ -12,8 +12,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from tritool.errors import TritoolError
 
-console = Console(stderr=True)
-out = Console()
+# Wide enough for the tables when output goes to a file or CI log (rich assumes 80 columns there).
+console = Console(stderr=True, width=None if sys.stderr.isatty() else 140)
+out = Console(width=None if sys.stdout.isatty() else 140)
 
 
 @contextlib.contextmanager

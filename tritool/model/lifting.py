@@ -117,14 +117,18 @@ class ChunkGeometry(NamedTuple):
 
     n_uv (B, N, Qc, Z, 2), visible (B, N, Qc, Z); pairs (M, 3) rows (b, n, q) of every (batch item,
     camera, query) where at least one reference point is visible, in (b, n, q) order; pair_vis (M,)
-    fraction of the query's reference points that camera sees; group_sizes: pairs per (b, n), B*N ints.
+    fraction of the query's reference points that camera sees; anchors (M2, 2) rows (pair, z) of the
+    visible reference points of each pair, in pair order (only these are sampled: about half of a
+    pillar's points fall outside a camera that sees the pillar); anchor_group_sizes: rows of `anchors`
+    per (b, n), B*N ints.
     """
 
     n_uv: torch.Tensor
     visible: torch.Tensor
     pairs: torch.Tensor
     pair_vis: torch.Tensor
-    group_sizes: list[int]
+    anchors: torch.Tensor
+    anchor_group_sizes: list[int]
 
 
 def chunk_geometry(K, T_ego_cam, ref_ego, image_hw) -> ChunkGeometry:
@@ -135,8 +139,10 @@ def chunk_geometry(K, T_ego_cam, ref_ego, image_hw) -> ChunkGeometry:
     pairs = seen.nonzero()  # row-major: sorted by (b, n, q)
     vis_pair = visible[pairs[:, 0], pairs[:, 1], pairs[:, 2]]  # (M, Z)
     pair_vis = vis_pair.to(n_uv.dtype).mean(-1)
-    group_sizes = seen.flatten(0, 1).sum(-1).tolist()
-    return ChunkGeometry(n_uv, visible, pairs, pair_vis, group_sizes)
+    anchors = vis_pair.nonzero()  # (M2, 2), sorted by pair, hence by (b, n)
+    group = pairs[:, 0] * N + pairs[:, 1]
+    anchor_group_sizes = torch.bincount(group[anchors[:, 0]], minlength=B * N).tolist()
+    return ChunkGeometry(n_uv, visible, pairs, pair_vis, anchors, anchor_group_sizes)
 
 
 # --------------------------------------------------------------------------------------------- layers
@@ -192,19 +198,23 @@ class PerImageDeformableAttention(nn.Module):
         logits = self.attention_weights(query).view(B, Qc, h, Z, P)[b, q]
         vis = geo.visible[b, n, q]  # (M, Z)
         logits = logits.masked_fill(~vis[:, None, :, None], -torch.inf)
-        weights = logits.flatten(2).softmax(-1)  # (M, h, Z*P), zero on invisible reference points
-        loc = (geo.n_uv[b, n, q][:, None, :, None, :] + offsets).flatten(2, 3)  # (M, h, Z*P, 2)
+        weights = logits.flatten(2).softmax(-1).view(-1, h, Z, P)  # (M, h, Z, P), zero on invisible points
+        # Sample visible reference points only; their weights already sum to 1 per (pair, head).
+        pair_i, z_i = geo.anchors.unbind(-1)
+        loc = geo.n_uv[b[pair_i], n[pair_i], q[pair_i], z_i][:, None, None, :] + offsets[pair_i, :, z_i]  # (M2, h, P, 2)
+        w = weights[pair_i, :, z_i]  # (M2, h, P)
         outs = []
         start = 0
-        for g, size in enumerate(geo.group_sizes):  # one camera of one batch item at a time
+        for g, size in enumerate(geo.anchor_group_sizes):  # one camera of one batch item at a time
             if size == 0:
                 continue
             sl = slice(start, start + size)
-            outs.append(deformable_sample(values[g // N, g % N], loc[sl], weights[sl]))
+            outs.append(deformable_sample(values[g // N, g % N], loc[sl], w[sl]))
             start += size
-        if not outs:
-            return query.new_zeros(0, self.dim)
-        return torch.cat(outs, 0)
+        out = query.new_zeros(geo.pairs.shape[0], self.dim)
+        if outs:
+            out = out.index_add(0, pair_i, torch.cat(outs, 0))
+        return out
 
 
 class CrossImageAttention(nn.Module):

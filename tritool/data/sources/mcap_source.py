@@ -559,6 +559,7 @@ class _UnitReader:
         self.dropped_groups = 0
         self.bad_frames = 0
         self.stamp_fallbacks = 0
+        self.max_pending_images = 0
         self._factories = None
 
     # ----------------------------------------------------------------------------------- stats
@@ -577,6 +578,7 @@ class _UnitReader:
             "incomplete_frames_dropped": self.dropped_groups,
             "frames_with_bad_transforms": self.bad_frames,
             "stamps_from_log_time": self.stamp_fallbacks,
+            "max_pending_images": self.max_pending_images,
             "ignored_topics": dict(sorted(self.ignored.items())),
             "notes": self.notes,
         }
@@ -805,6 +807,7 @@ class _UnitReader:
         g.images[topic] = img
         g.nbytes += len(img.data)
         self.pending_bytes += len(img.data)
+        self.max_pending_images = max(self.max_pending_images, sum(len(p.images) for p in self.pending))
 
     # ------------------------------------------------------------------------------- emitting
     def _needed_chains(self) -> list[tuple[str, str]]:
@@ -983,4 +986,5 @@ class _UnitReader:
             distortion=cal.D.copy(),
             T_world_ego=T_world_ego,
             extra_json=json.dumps({"topic": topic, "frame_id": cam.frame_id}, sort_keys=True),
+            source_ref=f"{self.path} topic {topic} t={img.stamp_ns}",
         )

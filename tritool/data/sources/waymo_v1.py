@@ -251,6 +251,7 @@ class WaymoV1Source(Source):
             distortion=dist,
             T_world_ego=_mat4(img.pose, f"camera {name} pose") if img.HasField("pose") else None,
             extra_json=json.dumps(extra, sort_keys=True),
+            source_ref=f"{where} camera {name}",
         )
 
 

@@ -280,6 +280,7 @@ class WaymoV2Source(Source):
             distortion=cal["distortion"].copy(),
             T_world_ego=T_world_ego,
             extra_json=json.dumps(extra, sort_keys=True),
+            source_ref=where,
         )
 
     @staticmethod

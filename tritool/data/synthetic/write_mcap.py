@@ -9,7 +9,7 @@ Layout written (what `McapSource` reads back with its defaults):
   /tf                 world_frame <- vehicle_frame at every frame timestamp (Frame.T_world_ego) and every
                       camera timestamp (CameraImage.T_world_ego, when set), as foxglove.FrameTransform |
                       tf2_msgs/msg/TFMessage. Quaternions are written x, y, z, w.
-Log times equal the message stamps. Camera extrinsics are taken as constant (first frame's).
+Topic names are `image_topic` / `calibration_topic` with {cam} filled in. Log times equal the stamps. Camera extrinsics are taken as constant (first frame's).
 `omit_calibration` / `omit_tf` (camera names) and `extra_messages` (raw records, protobuf/json only)
 make broken logs for fault tests.
 """
@@ -240,6 +240,8 @@ def write_mcap(
     vehicle_frame: str = "base_link",
     world_frame: str = "map",
     camera_frame_suffix: str = "_optical_frame",
+    image_topic: str = "/{cam}/image",
+    calibration_topic: str = "/{cam}/camera_info",
     raw_encoding: str = "rgb8",
     compression: str = "zstd",
     chunk_size: int = 1 << 20,
@@ -275,7 +277,7 @@ def write_mcap(
             P = np.concatenate([K, np.zeros((3, 1))], axis=1)
             model = c.distortion_model if c.distortion_model != "none" else "none"
             if c.name not in omit_calibration:
-                events.append((c.timestamp_ns, 2, "calib", f"/{c.name}/camera_info", {
+                events.append((c.timestamp_ns, 2, "calib", calibration_topic.format(cam=c.name), {
                     "stamp": c.timestamp_ns, "frame_id": fid, "width": int(c.width), "height": int(c.height),
                     "model": model, "D": np.asarray(c.distortion, dtype=np.float64).reshape(-1).tolist(),
                     "K": K.reshape(-1).tolist(), "R": np.eye(3).reshape(-1).tolist(), "P": P.reshape(-1).tolist()}))
@@ -283,11 +285,11 @@ def write_mcap(
                 if c.image_format != "raw:rgb8":
                     raise ValueError(f"camera {c.name}: cannot write {c.image_format} (only raw:rgb8)")
                 data, step = _raw_payload(c.image_bytes, c.width, c.height, raw_encoding)
-                events.append((c.timestamp_ns, 3, "raw", f"/{c.name}/image", {
+                events.append((c.timestamp_ns, 3, "raw", image_topic.format(cam=c.name), {
                     "stamp": c.timestamp_ns, "frame_id": fid, "width": int(c.width), "height": int(c.height),
                     "encoding": raw_encoding, "step": step, "data": data}))
             else:
-                events.append((c.timestamp_ns, 3, "image", f"/{c.name}/image", {
+                events.append((c.timestamp_ns, 3, "image", image_topic.format(cam=c.name), {
                     "stamp": c.timestamp_ns, "frame_id": fid, "format": c.image_format, "data": bytes(c.image_bytes)}))
     events.sort(key=lambda e: (e[0], e[1]))
     with atomic_path(path) as tmp:

@@ -1,0 +1,218 @@
+"""MCAP adapter: write -> read round trips (Foxglove protobuf / JSON, ROS 2), grouping, mapping, raw pixels."""
+
+import json
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.data.io_frames import CAMS, assert_same_frames, make_frames
+from tritool.data.frame import Frame
+from tritool.data.ingest import IngestOptions, ingest
+from tritool.data.shards import ShardSet
+from tritool.data.sources import open_source
+from tritool.data.sources.base import BadRecord
+from tritool.data.sources.mcap_source import McapSource, camera_names_for, pair_calibrations, raw_to_rgb8
+from tritool.data.synthetic.write_mcap import write_mcap
+from tritool.geometry.camera import T_WAYMOCAM_CVCAM
+
+
+def read_all(src, unit=None):
+    unit = unit or src.units()[0]
+    out = list(src.frames(unit))
+    return [o for o in out if isinstance(o, Frame)], [o for o in out if isinstance(o, BadRecord)]
+
+
+@pytest.mark.parametrize("encoding", ["protobuf", "json", "ros2"])
+def test_round_trip_compressed(tmp_path, encoding):
+    frames = make_frames(4)
+    path = write_mcap(frames, tmp_path / "log.mcap", encoding)
+    src = open_source(path, "auto")
+    assert isinstance(src, McapSource)
+    got, bad = read_all(src)
+    assert bad == []
+    for f in frames:
+        f.scene = "log"
+    assert_same_frames(got, frames)
+    assert [g.scene for g in got] == ["log"] * 4
+    st = src.describe()["units"]["log.mcap"]
+    assert st["world_frame"] == "map" and st["frames"] == 4
+    assert {c["calibration_topic"] for c in st["cameras"].values()} == {f"/{n}/camera_info" for n in CAMS}
+
+
+@pytest.mark.parametrize("encoding,raw_encoding", [("protobuf", "rgb8"), ("ros2", "bgr8"), ("json", "rgba8")])
+def test_round_trip_raw_images_become_rgb8(tmp_path, encoding, raw_encoding):
+    frames = make_frames(2, raw=True)
+    path = write_mcap(frames, tmp_path / "raw.mcap", encoding, raw_encoding=raw_encoding)
+    got, bad = read_all(McapSource(path))
+    assert bad == []
+    assert_same_frames(got, frames)  # bytes identical to the rgb8 originals, whatever the wire encoding
+    assert got[0].cameras[0].image_format == "raw:rgb8"
+
+
+def test_ingest_engine_and_shards(tmp_path):
+    frames = make_frames(3)
+    path = write_mcap(frames, tmp_path / "in" / "drive.mcap", "protobuf")
+    src = open_source(tmp_path / "in", "mcap")
+    m = ingest(src, tmp_path / "out", IngestOptions(command="test"))
+    assert m["totals"]["frames"] == 3 and m["skipped"] == []
+    assert m["source"]["units"]["drive.mcap"]["frames"] == 3
+    back = list(ShardSet(tmp_path / "out").iter_frames())
+    for f in frames:
+        f.scene = "drive"
+        f.cameras.sort(key=lambda c: [c2["name"] for c2 in m["rig"]].index(c.name))
+    assert_same_frames(back, frames)
+    assert path.exists()
+
+
+def test_adapter_is_picklable_and_workers(tmp_path):
+    for i in range(2):
+        write_mcap(make_frames(2, scene=f"s{i}"), tmp_path / "in" / f"log{i}.mcap", "json")
+    src = McapSource(tmp_path / "in", sync_tolerance_ms=25, camera_map={"/FRONT/image": "F", "/SIDE_LEFT/image": "L"})
+    clone = pickle.loads(pickle.dumps(src))
+    assert clone.camera_map == src.camera_map and clone.sync_tolerance_ns == 25_000_000
+    m = ingest(src, tmp_path / "out", IngestOptions(workers=2, command="test"))
+    assert m["totals"]["frames"] == 4 and sorted(c["name"] for c in m["rig"]) == ["F", "L"]
+    assert [s["name"] for s in m["scenes"]] == ["log0", "log1"]
+
+
+def test_camera_map_selects_and_renames(tmp_path):
+    path = write_mcap(make_frames(2), tmp_path / "a.mcap", "protobuf")
+    got, bad = read_all(McapSource(path, camera_map='{"/FRONT/image": "cam_f"}'))
+    assert bad == [] and [c.name for c in got[0].cameras] == ["cam_f"]
+    got, _ = read_all(McapSource(path, camera_map="/FRONT/image=f,/SIDE_LEFT/image=l"))
+    assert [c.name for c in got[0].cameras] == ["f", "l"]
+
+
+def test_calibration_paired_by_frame_id_when_topics_differ(tmp_path):
+    frames = make_frames(2)
+    path = write_mcap(frames, tmp_path / "a.mcap", "ros2", image_topic="/sensors/{cam}/image_raw",
+                      calibration_topic="/calib_{cam}")
+    src = McapSource(path)
+    got, bad = read_all(src)
+    assert bad == []
+    assert_same_frames(got, frames)
+    cams = src.describe()["units"]["a.mcap"]["cameras"]
+    assert cams["FRONT"]["calibration_topic"] == "/calib_FRONT"
+
+
+def test_topic_naming_and_prefix_pairing():
+    topics = ["/CAM_FRONT/image_rect_compressed", "/cam/left/image_raw", "/cam/right/image_raw/compressed"]
+    assert camera_names_for(topics) == {topics[0]: "CAM_FRONT", topics[1]: "left", topics[2]: "right"}
+    calibs = ["/CAM_FRONT/camera_info", "/cam/left/camera_info", "/cam/right/camera_info"]
+    assert pair_calibrations(topics, calibs) == dict(zip(topics, calibs))
+    assert camera_names_for(["/a/front/image", "/b/front/image"]) == {"/a/front/image": "a_front",
+                                                                      "/b/front/image": "b_front"}
+
+
+def test_grouping_tolerance_and_unpaired_images(tmp_path):
+    frames = make_frames(5)
+    del frames[2].cameras[1]  # FRONT_LEFT drops one image
+    path = write_mcap(frames, tmp_path / "a.mcap", "protobuf")
+    src = McapSource(path)
+    got, bad = read_all(src)
+    assert bad == [] and [g.timestamp_ns for g in got] == [f.timestamp_ns for i, f in enumerate(frames) if i != 2]
+    st = src.describe()["units"]["a.mcap"]
+    assert st["incomplete_frames_dropped"] == 1
+    assert st["cameras"]["FRONT"]["unpaired"] == 1 and st["cameras"]["FRONT_LEFT"]["unpaired"] == 0
+    # images 4 ms / 8 ms after FRONT: a 3 ms tolerance pairs nothing -> one clear bad record
+    got, bad = read_all(McapSource(path, sync_tolerance_ms=3))
+    assert got == [] and len(bad) == 1 and "no complete multi-camera frame" in bad[0].reason
+
+
+def test_bounded_pending_window(tmp_path):
+    frames = make_frames(30, w=16, h=16)
+    path = write_mcap(frames, tmp_path / "a.mcap", "protobuf", chunk_size=4096)
+    src = McapSource(path, lookahead_s=0.15)
+    got, bad = read_all(src)
+    assert len(got) == 30 and bad == []
+    assert src.describe()["units"]["a.mcap"]["max_pending_images"] <= 3 * 4  # ~2-3 frames, not 30
+
+
+def test_no_world_frame_gives_identity_and_a_note(tmp_path):
+    frames = make_frames(2)
+    path = write_mcap(frames, tmp_path / "a.mcap", "json", world_frame="gnss_origin")
+    src = McapSource(path)
+    got, bad = read_all(src)
+    assert bad == []
+    np.testing.assert_allclose(got[0].T_world_ego, np.eye(4))
+    assert all(c.T_world_ego is None for c in got[0].cameras)
+    assert any("identity" in n for n in src.describe()["units"]["a.mcap"]["notes"])
+    got, _ = read_all(McapSource(path, world_frame="gnss_origin"))  # named explicitly: used
+    np.testing.assert_allclose(got[0].T_world_ego, frames[0].T_world_ego, atol=1e-9)
+
+
+def test_vehicle_frame_option_and_flu_camera_axes(tmp_path):
+    frames = make_frames(2)
+    path = write_mcap(frames, tmp_path / "a.mcap", "protobuf", vehicle_frame="ego", camera_frame_suffix="_link")
+    got, bad = read_all(McapSource(path))  # base_link is not in this tree
+    assert got == [] and len(bad) == 3 and all("not connected" in b.reason for b in bad)
+    got, bad = read_all(McapSource(path, vehicle_frame="ego", camera_axes="flu"))
+    assert bad == []
+    np.testing.assert_allclose(got[0].cameras[0].T_ego_cam, frames[0].cameras[0].T_ego_cam @ T_WAYMOCAM_CVCAM,
+                               atol=1e-9)
+
+
+def test_detect(tmp_path):
+    path = write_mcap(make_frames(1), tmp_path / "a.mcap", "json")
+    other = tmp_path / "noext"
+    other.write_bytes(path.read_bytes())
+    assert McapSource.detect(path) and McapSource.detect(other) and McapSource.detect(tmp_path)
+    (tmp_path / "x.txt").write_text("hello")
+    assert not McapSource.detect(tmp_path / "x.txt")
+
+
+# ----------------------------------------------------------------------------------------- raw pixels
+
+
+def test_raw_conversions():
+    rgb = np.zeros((4, 6, 3), np.uint8)
+    rgb[..., 0], rgb[..., 1], rgb[..., 2] = 200, 100, 50
+    rgb[0, 0] = (1, 2, 3)
+    want = rgb.tobytes()
+    assert raw_to_rgb8(rgb[..., ::-1].tobytes(), 6, 4, "bgr8") == want
+    bgra = np.concatenate([rgb[..., ::-1], np.full((4, 6, 1), 7, np.uint8)], axis=2)
+    assert raw_to_rgb8(bgra.tobytes(), 6, 4, "bgra8") == want
+    # row padding (step > width * channels)
+    padded = np.zeros((4, 20), np.uint8)
+    padded[:, :18] = rgb.reshape(4, 18)
+    assert raw_to_rgb8(padded.tobytes(), 6, 4, "rgb8", step=20) == want
+    mono16 = np.full((2, 3), 0x1234, ">u2")
+    out = np.frombuffer(raw_to_rgb8(mono16.tobytes(), 3, 2, "mono16", bigendian=True), np.uint8)
+    assert (out == 0x12).all()
+    with pytest.raises(ValueError, match="needs"):
+        raw_to_rgb8(b"\x00" * 10, 6, 4, "rgb8")
+    with pytest.raises(ValueError, match="not supported"):
+        raw_to_rgb8(b"\x00" * 10, 6, 4, "32FC1")
+
+
+@pytest.mark.parametrize("pattern", ["rggb", "bggr", "gbrg", "grbg"])
+def test_bayer_pattern_names(pattern):
+    """A solid colour mosaicked in the named ROS pattern demosaics back to that colour."""
+    colour = {"r": 200, "g": 120, "b": 40}
+    h, w = 8, 8
+    mosaic = np.zeros((h, w), np.uint8)
+    for dy in range(2):
+        for dx in range(2):
+            mosaic[dy::2, dx::2] = colour[pattern[2 * dy + dx]]
+    out = np.frombuffer(raw_to_rgb8(mosaic.tobytes(), w, h, f"bayer_{pattern}8"), np.uint8).reshape(h, w, 3)
+    np.testing.assert_allclose(out[2:-2, 2:-2].reshape(-1, 3).mean(0), [200, 120, 40], atol=2)
+
+
+@pytest.mark.parametrize("encoding", ["uyvy", "yuyv"])
+def test_yuv422_layout(encoding):
+    """No chroma (U = V = 128): grey pixels whose brightness follows each pixel's own Y sample."""
+    y = np.array([[40, 80, 120, 160], [200, 220, 60, 100]], np.uint8)
+    packed = np.full((2, 4, 2), 128, np.uint8)
+    packed[..., 1 if encoding == "uyvy" else 0] = y
+    out = np.frombuffer(raw_to_rgb8(packed.tobytes(), 4, 2, encoding), np.uint8).reshape(2, 4, 3).astype(int)
+    assert np.abs(out[..., 0] - out[..., 2]).max() <= 2 and np.abs(out[..., 0] - out[..., 1]).max() <= 2
+    assert (np.argsort(out[..., 1].ravel()) == np.argsort(y.ravel())).all()
+
+
+def test_describe_is_json(tmp_path):
+    path = write_mcap(make_frames(1), tmp_path / "a.mcap", "ros2")
+    src = McapSource(path)
+    read_all(src)
+    json.dumps(src.describe())
