@@ -94,8 +94,10 @@ def test_shards_open_with_plain_pyarrow(nus, tmp_path):
     assert table.num_rows == 1
     cams = table.column("cameras")[0].as_py()
     assert [c["name"] for c in cams][:1] == ["CAM_FRONT"] and len(cams[0]["K"]) == 9
-    duckdb = pytest.importorskip("duckdb")
-    assert duckdb.sql(f"SELECT count(*) FROM '{out / m['shards'][0]['file']}'").fetchone()[0] == 1
+    duckdb = pytest.importorskip("duckdb")  # DuckDB scans the Arrow table in place
+    frames = table  # noqa: F841 (referenced by name in the SQL)
+    assert duckdb.sql("SELECT count(*), min(frame_index) FROM frames").fetchall() == [(1, 0)]
+    assert duckdb.sql("SELECT len(cameras) FROM frames").fetchall() == [(6,)]
 
 
 def _only(out):

@@ -41,7 +41,7 @@ def _rig(n: int, f: float = 20.0, yaw0: float = 0.0, h: int = H, w: int = W):
 
 
 def _cfg(**kw) -> LiftingConfig:
-    base = dict(variant="pillar", dim=16, heads=2, points=2, pillar_points=3, sets=2, ffn_dim=24, pe_freqs=3,
+    base = dict(variant="pillar", dim=16, heads=2, pillar_points=3, pillar_offsets=2, grid_offsets=3, sets=2, ffn_dim=24, pe_freqs=3,
                 query_chunk=100000)
     base.update(kw)
     return LiftingConfig(**base)

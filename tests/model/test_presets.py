@@ -87,7 +87,8 @@ def test_bad_overrides_raise(bad):
 
 def _lifting_params(c: LiftingConfig, in_channels: int, feat: int) -> int:
     """Hand count of TriplaneLifting's parameters (see tritool/model/lifting.py)."""
-    d, f, hzp = c.dim, c.ffn_dim, c.heads * (1 if c.variant == "grid" else c.pillar_points) * c.points
+    d, f = c.dim, c.ffn_dim
+    hzp = c.heads * (c.grid_offsets if c.variant == "grid" else c.pillar_points * c.pillar_offsets)
     pos = 6 * c.pe_freqs * d + d + d * d + d
     plane = 3 * d if c.variant == "pillar" else 0
     per_set = ((in_channels * d + d)              # value projection
@@ -111,10 +112,16 @@ def test_lifting_parameter_count_by_hand(name, variant):
 
 
 def test_paper_lifting_count_value():
-    """Our paper-preset lifting (pillar) has 1,084,992 parameters; the paper reports 6.5M for its 4
-    attention layers (internal widths not published)."""
+    """Paper-preset lifting (pillar, d = 192, 8 heads x 8 points x 1 offset, FFN 768): 1,010,880 parameters.
+
+    pos MLP 42*192+192 + 192*192+192 = 45,312; plane embedding 576; per set: value 192*192+192 = 37,056,
+    offsets 192*128+128 = 24,704, weights 192*64+64 = 12,352, q/k/out 3*37,056 = 111,168, LayerNorms 768,
+    FFN 2*192*768+768+192 = 295,872 -> 481,920; two sets 963,840; output LayerNorms 1,152.
+    The paper reports 6.5M for its 4 attention layers (internal widths not published).
+    """
     cfg = get_preset("paper")
-    assert _lifting_params(cfg.lifting, 192, 192) == 1_084_992
+    assert 45_312 + 576 + 2 * 481_920 + 1_152 == 1_010_880
+    assert _lifting_params(cfg.lifting, 192, 192) == 1_010_880
 
 
 RENDER = importlib.util.find_spec("tritool.model.render") is not None

@@ -237,11 +237,15 @@ def assign_splits(scenes: list[str], val_fraction: float, val_scenes: list[str] 
 
 
 def rig_order_key(cam: dict) -> tuple:
-    """Front-facing first: by |azimuth| of the optical axis in the ego frame (1 degree bins)."""
+    """Front-facing first: by |azimuth| of the optical axis in the ego frame (1 degree bins), then the
+    wider field of view first (front wide before front tele), then the source's order."""
+    from tritool.geometry.camera import fov_deg
+
     T = np.asarray(cam["T_ego_cam"]).reshape(4, 4)
     axis = T[:3, 2]
     az = abs(math.degrees(math.atan2(axis[1], axis[0])))
-    return (round(az), cam.get("source_order", 0))
+    hfov = fov_deg(np.asarray(cam["K"]).reshape(3, 3), cam["width"], cam["height"])[0]
+    return (round(az), -round(hfov), cam.get("source_order", 0))
 
 
 def rig_summary(frame: Frame) -> list[dict]:

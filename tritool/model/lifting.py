@@ -330,8 +330,8 @@ def pillar_queries(grid: GridSpec, n_anchors: int) -> dict[str, torch.Tensor]:
 class TriplaneLifting(nn.Module):
     """Image features of N cameras -> Triplane (B, feat_dim, ...) for a fixed grid.
 
-    cfg: a LiftingConfig (tritool.model.presets): variant, dim, heads, points, pillar_points, sets,
-    ffn_dim, pe_freqs, offset_scale, query_chunk, out_bias, out_gain, checkpoint.
+    cfg: a LiftingConfig (tritool.model.presets): variant, dim, heads, pillar_points, pillar_offsets,
+    grid_offsets, sets, ffn_dim, pe_freqs, offset_scale, query_chunk, out_bias, out_gain, checkpoint.
     """
 
     def __init__(self, cfg, grid: GridSpec, in_channels: int, feat_dim: int):
@@ -342,7 +342,7 @@ class TriplaneLifting(nn.Module):
         self.grid = grid
         self.feat_dim = feat_dim
         dim = cfg.dim
-        anchors = 1 if cfg.variant == "grid" else cfg.pillar_points
+        anchors, offsets = (1, cfg.grid_offsets) if cfg.variant == "grid" else (cfg.pillar_points, cfg.pillar_offsets)
         queries = grid_queries(grid) if cfg.variant == "grid" else pillar_queries(grid, anchors)
         for k, v in queries.items():
             # Derived from the grid, not learned: rebuilt at construction, so not saved in checkpoints.
@@ -355,7 +355,7 @@ class TriplaneLifting(nn.Module):
         # plane, not per camera, so camera count stays free.
         self.plane_embed = nn.Parameter(torch.randn(3, dim) * 0.02) if cfg.variant == "pillar" else None
         self.sets = nn.ModuleList(
-            LiftingSet(in_channels, dim, cfg.heads, anchors, cfg.points, cfg.ffn_dim, cfg.offset_scale)
+            LiftingSet(in_channels, dim, cfg.heads, anchors, offsets, cfg.ffn_dim, cfg.offset_scale)
             for _ in range(cfg.sets)
         )
         self.out_proj = nn.Linear(dim, feat_dim) if dim != feat_dim else nn.Identity()

@@ -64,8 +64,9 @@ class LiftingConfig:
     variant: str = "pillar"  # grid (dense Sx*Sy*Sz queries) | pillar (plane queries)
     dim: int = 32  # query width inside the attention layers
     heads: int = 4
-    points: int = 2  # sampling offsets per reference point, per head
-    pillar_points: int = 4  # reference points along each pillar query's orthogonal axis
+    pillar_points: int = 4  # pillar: reference points along each query's orthogonal axis
+    pillar_offsets: int = 2  # pillar: sampling offsets per reference point, per head
+    grid_offsets: int = 4  # grid: sampling offsets per head around the query's cell centre
     sets: int = 2  # per-image + cross-image attention pairs (2 sets = 4 attention layers)
     ffn_dim: int = 64
     pe_freqs: int = 6  # sinusoidal frequencies per axis (pi * 2^k); 2^pe_freqs >= cells per axis
@@ -101,8 +102,8 @@ def _cpu_small() -> ModelConfig:
         feat_dim=32,
         image_hw=(64, 96),
         encoder=EncoderConfig(backbone="small_cnn", out_channels=32, stride=4, width=32),
-        lifting=LiftingConfig(variant="pillar", dim=32, heads=4, points=2, pillar_points=4, sets=2, ffn_dim=64,
-                              pe_freqs=6, query_chunk=4096),
+        lifting=LiftingConfig(variant="pillar", dim=32, heads=4, pillar_points=4, pillar_offsets=2, grid_offsets=4,
+                              sets=2, ffn_dim=64, pe_freqs=6, query_chunk=4096),
         render=RenderConfig(),
     )
 
@@ -114,8 +115,10 @@ def _paper() -> ModelConfig:
         feat_dim=192,
         image_hw=(320, 512),
         encoder=EncoderConfig(backbone="dinov2_small", out_channels=192),
-        lifting=LiftingConfig(variant="pillar", dim=192, heads=8, points=2, pillar_points=8, sets=2, ffn_dim=768,
-                              pe_freqs=7, query_chunk=8192),
+        # Pillar: 8 reference points x 1 offset = 8 samples per head and camera, as BEVFormer's
+        # spatial cross-attention (4 z anchors x 2); grid: 4 offsets around the cell centre.
+        lifting=LiftingConfig(variant="pillar", dim=192, heads=8, pillar_points=8, pillar_offsets=1, grid_offsets=4,
+                              sets=2, ffn_dim=768, pe_freqs=7, query_chunk=8192),
         render=RenderConfig(),
     )
 

@@ -53,6 +53,8 @@ One unit per MCAP file; scene = file stem (or `scene=` for a single file). Optio
 from __future__ import annotations
 
 import base64
+import contextlib
+import io
 import json
 from collections import Counter
 from dataclasses import dataclass, field
@@ -664,7 +666,8 @@ class _UnitReader:
 
             self._factories = (PbFactory(), Ros2Factory())
         for fac in self._factories:
-            dec = fac.decoder_for(channel.message_encoding, schema)
+            with contextlib.redirect_stderr(io.StringIO()):  # the ROS 2 msg parser prints its errors
+                dec = fac.decoder_for(channel.message_encoding, schema)
             if dec is not None:
                 return dec
         return None

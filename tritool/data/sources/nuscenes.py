@@ -65,6 +65,7 @@ class NuScenesSource(Source):
         d = dict(self.__dict__)
         d["_t"] = None  # tables are re-read in each worker, not pickled
         d.pop("_pose_by_ts", None)
+        d.pop("_depth_scale", None)
         return d
 
     # ---------------------------------------------------------------------------------------- tables
@@ -216,6 +217,7 @@ class NuScenesSource(Source):
                 yield BadRecord(str(img_path), f"cannot read image ({e.strerror or e})")
                 return
             fmt = FORMATS.get(str(sd.get("fileformat", img_path.suffix.lstrip("."))).lower()) or sniff_format(data)
+            depth_bytes, depth_scale = self._depth_for(sd["filename"])
             cams.append(
                 CameraImage(
                     name=sd["_channel"],
@@ -228,6 +230,8 @@ class NuScenesSource(Source):
                     T_ego_cam=T_ego_cam,
                     distortion_model="none",
                     T_world_ego=T_world_ego,
+                    depth_bytes=depth_bytes,
+                    depth_scale=depth_scale,
                     source_ref=str(img_path),
                 )
             )
@@ -244,6 +248,18 @@ class NuScenesSource(Source):
             cameras=cams,
             source_ref=f"{tables / 'sample.json'} token {sample_token}",
         )
+
+    def _depth_for(self, filename: str) -> tuple[bytes | None, float]:
+        """Optional depth labels beside the images (tritool's synthetic layouts): depth/<CAM>/<stem>.png
+        with depth/depth_info.json giving metres per unit. Real nuScenes has none."""
+        info = self.path / "depth" / "depth_info.json"
+        if not info.exists():
+            return None, 0.0
+        if getattr(self, "_depth_scale", None) is None:
+            self._depth_scale = float(json.loads(info.read_text())["depth_scale_m_per_unit"])
+        rel = Path(filename)
+        p = self.path / "depth" / rel.parent.name / f"{rel.stem}.png"
+        return (p.read_bytes(), self._depth_scale) if p.exists() else (None, 0.0)
 
     def _pose_at_sample(self, sample_token: str, ts_us: int) -> np.ndarray | None:
         t = self.t
