@@ -7,8 +7,10 @@
 Every case runs in its own subprocess so its peak memory is its own: ru_maxrss of that process (CPU;
 includes the Python/torch runtime and the weights, reported separately as `rss_after_build_mb`) or
 torch.cuda.max_memory_allocated (GPU). Forward time is the median of `--repeats` runs after one
-warm-up, under torch.inference_mode, split into encoder and lifting. A fixed 1024^3 matmul timed in
-the same process is the baseline (`ratio_to_matmul`), so numbers from busy or different machines compare.
+warm-up, under torch.inference_mode, split into encoder and lifting (medians of each), plus the minimum
+(least disturbed when other processes share the cores). A 1024^3 matmul timed in the same process just
+before every forward is the baseline (`ratio_to_matmul`, median of per-run ratios), so numbers from busy
+or different machines compare.
 
 Rig: 7 cameras (front wide, front tele, front-left/right, rear-left/right, rear) at the preset's image
 size, or --cameras / --hw to change it.
@@ -77,15 +79,16 @@ def run_case(case: dict) -> dict:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
     a = torch.randn(1024, 1024, device=dev)
-    for _ in range(2):
+
+    def matmul_baseline() -> float:
+        """Seconds per 1024^3 matmul, timed next to every forward (the machine's speed right then)."""
         a @ a
-    sync()
-    t = time.perf_counter()
-    for _ in range(10):
-        a @ a
-    sync()
-    matmul_s = (time.perf_counter() - t) / 10
-    del a
+        sync()
+        t = time.perf_counter()
+        for _ in range(5):
+            a @ a
+        sync()
+        return (time.perf_counter() - t) / 5
 
     cfg = get_preset(case["preset"], [f"lifting.variant={case['variant']}", *case.get("overrides", [])])
     hw = tuple(case["hw"]) if case.get("hw") else tuple(cfg.image_hw)
@@ -99,9 +102,10 @@ def run_case(case: dict) -> dict:
     if cuda:
         torch.cuda.reset_peak_memory_stats()
 
-    enc_s, lift_s, tot_s = [], [], []
+    enc_s, lift_s, tot_s, mm_s = [], [], [], []
     with torch.inference_mode():
         for i in range(1 + case["repeats"]):
+            mm = matmul_baseline()
             sync()
             t0 = time.perf_counter()
             feats = model._features(images)
@@ -114,6 +118,7 @@ def run_case(case: dict) -> dict:
                 enc_s.append(t1 - t0)
                 lift_s.append(t2 - t1)
                 tot_s.append(t2 - t0)
+                mm_s.append(mm)
             del feats, planes
     out = dict(case)
     out.update(
@@ -127,10 +132,12 @@ def run_case(case: dict) -> dict:
         encoder_s=statistics.median(enc_s),
         lifting_s=statistics.median(lift_s),
         forward_s=statistics.median(tot_s),
+        forward_min_s=min(tot_s),  # least disturbed by other processes on a shared machine
         forward_all_s=tot_s,
-        matmul_1024_s=matmul_s,
-        ratio_to_matmul=statistics.median(tot_s) / matmul_s,
+        matmul_1024_s=statistics.median(mm_s),
+        ratio_to_matmul=statistics.median(t / m for t, m in zip(tot_s, mm_s)),
         rss_after_build_mb=rss_build,
+        loadavg_1min_at_end=os.getloadavg()[0],  # > threads means other processes shared the cores
     )
     if cuda:
         out["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
@@ -191,7 +198,8 @@ def main(argv=None) -> int:
             if "peak_cuda_mb" in r:
                 mem = f"cuda peak {r['peak_cuda_mb']:.0f} MB"
             print(f"{preset:9s} {variant:6s} {r['cameras']} x {r['hw'][0]}x{r['hw'][1]}  queries {r['queries']:>7d}  "
-                  f"forward {r['forward_s']:.3f} s (enc {r['encoder_s']:.3f}, lift {r['lifting_s']:.3f})  {mem}  "
+                  f"forward {r['forward_s']:.3f} s (min {r['forward_min_s']:.3f}; enc {r['encoder_s']:.3f}, lift {r['lifting_s']:.3f})  "
+                  f"{mem}  "
                   f"lifting params {r['params']['lifting']:,}", file=sys.stderr)
     summary = {}
     for preset in presets:

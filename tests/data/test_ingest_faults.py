@@ -200,3 +200,27 @@ def test_fuzz_flipped_bytes(tmp_path):
             assert len(list(out.glob("*.arrow"))) == len(m["shards"]) and not list(out.glob(".*.tmp"))
             outcomes["ok"] += 1
     assert outcomes["error"] > 0  # the flips do hit structure
+
+
+def test_fuzz_waymo_v2_parquet(tmp_path):
+    import shutil
+
+    write_waymo_v2(make_frames(3, w=16, h=16), tmp_path / "src")
+    files = sorted(p.relative_to(tmp_path / "src") for p in (tmp_path / "src").rglob("*.parquet"))
+    rng = random.Random(99)
+    for case in range(9):
+        d = tmp_path / f"c{case}"
+        shutil.copytree(tmp_path / "src", d)
+        f = d / files[case % 3]
+        buf = bytearray(f.read_bytes())
+        for _ in range(rng.randint(1, 4)):
+            buf[rng.randrange(len(buf))] ^= 1 << rng.randrange(8)
+        f.write_bytes(bytes(buf))
+        out = tmp_path / f"out{case}"
+        try:
+            ingest(open_source(d, "waymo-v2"), out, IngestOptions(skip_bad=case % 2 == 1, command="t"))
+        except TritoolError as e:
+            assert "\n" not in str(e)
+            assert_clean(out)
+        else:
+            assert (out / "manifest.json").exists()

@@ -3,7 +3,6 @@
 import json
 import pickle
 
-import cv2
 import numpy as np
 import pytest
 
@@ -51,12 +50,15 @@ def test_round_trip_raw_images_become_rgb8(tmp_path, encoding, raw_encoding):
     assert got[0].cameras[0].image_format == "raw:rgb8"
 
 
-def test_ingest_engine_and_shards(tmp_path):
+def test_ingest_engine_and_shards(tmp_path, repo_root):
+    import jsonschema
+
     frames = make_frames(3)
     path = write_mcap(frames, tmp_path / "in" / "drive.mcap", "protobuf")
     src = open_source(tmp_path / "in", "mcap")
     m = ingest(src, tmp_path / "out", IngestOptions(command="test"))
     assert m["totals"]["frames"] == 3 and m["skipped"] == []
+    jsonschema.validate(m, json.loads((repo_root / "schemas" / "manifest.schema.json").read_text()))
     assert m["source"]["units"]["drive.mcap"]["frames"] == 3
     back = list(ShardSet(tmp_path / "out").iter_frames())
     for f in frames:
@@ -216,3 +218,18 @@ def test_describe_is_json(tmp_path):
     src = McapSource(path)
     read_all(src)
     json.dumps(src.describe())
+
+
+def test_cli_style_options(tmp_path):
+    """The options `tritool ingest` passes: cameras, scenes, camera_map (dict), vehicle_frame, tolerance_ms."""
+    write_mcap(make_frames(2, scene="x"), tmp_path / "in" / "a.mcap", "protobuf")
+    write_mcap(make_frames(2, scene="y"), tmp_path / "in" / "b.mcap", "protobuf")
+    src = open_source(tmp_path / "in", "mcap", cameras=["FRONT", "SIDE_LEFT"], scenes=["b"], tolerance_ms=9.0,
+                      vehicle_frame="base_link")
+    assert [u.id for u in src.units()] == ["b.mcap"] and src.sync_tolerance_ns == 9_000_000
+    got, bad = read_all(src)
+    assert bad == [] and [c.name for c in got[0].cameras] == ["FRONT", "SIDE_LEFT"]
+    got, bad = read_all(McapSource(tmp_path / "in", cameras="FRONT,NOPE"))
+    assert len(bad) == 1 and "NOPE" in bad[0].reason
+    with pytest.raises(Exception, match="unknown scene"):
+        McapSource(tmp_path / "in", scenes="zzz").units()

@@ -14,7 +14,7 @@ from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
-from tritool.data.sources.tfrecord import crc32c, encode_record, iter_records, masked_crc32c, scan_records
+from tritool.data.sources.tfrecord import crc32c, crc32c_py, encode_record, iter_records, masked_crc32c, scan_records
 from tritool.data.sources.waymo_v1 import WaymoV1Source, message_classes, parse_frame
 from tritool.data.sources.waymo_v2 import WaymoV2Source, read_vehicle_poses
 from tritool.data.synthetic.write_waymo_v1 import write_waymo_v1_tfrecord
@@ -35,6 +35,9 @@ def read_all(src, unit=None):
 
 def test_crc32c_known_vector_and_mask():
     assert crc32c(b"123456789") == 0xE3069283
+    assert crc32c_py(b"123456789") == 0xE3069283  # the fallback when google-crc32c is not installed
+    blob = bytes(range(256)) * 3 + b"tail"
+    assert crc32c_py(blob) == crc32c(blob)
     crc = crc32c(b"")
     assert masked_crc32c(b"") == ((((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF)
 
@@ -236,3 +239,16 @@ def test_v1_frame_message_classes_are_proto2_with_presence():
     assert f.HasField("pose")
     with pytest.raises(Exception):
         parse_frame(b"\xff\xff\xff")
+
+
+def test_scene_filters(tmp_path):
+    write_waymo_v1_tfrecord(make_frames(1, scene="seg1"), tmp_path / "v1" / "segment-seg1_with_camera_labels.tfrecord")
+    write_waymo_v1_tfrecord(make_frames(1, scene="seg2"), tmp_path / "v1" / "segment-seg2_with_camera_labels.tfrecord")
+    assert [u.id for u in open_source(tmp_path / "v1", "auto", scenes=["seg2"]).units()] == [
+        "segment-seg2_with_camera_labels.tfrecord"]
+    with pytest.raises(Exception, match="seg9"):
+        WaymoV1Source(tmp_path / "v1", scenes="seg9").units()
+    write_waymo_v2(make_frames(1, scene="s1"), tmp_path / "v2")
+    write_waymo_v2(make_frames(1, scene="s2"), tmp_path / "v2")
+    assert [u.id for u in WaymoV2Source(tmp_path / "v2", scenes=["s2"]).units()] == ["s2"]
+    assert [u.id for u in WaymoV2Source(tmp_path / "v2").units()] == ["s1", "s2"]

@@ -53,9 +53,12 @@ def _resnet18_file(tmp_path, wrap: str | None = None):
     return net, path
 
 
-@pytest.mark.parametrize("wrap", [None, "state_dict"])
+@pytest.mark.parametrize("wrap", [None, "state_dict", "no_fc"])
 def test_resnet_loads_local_state_dict(tmp_path, wrap):
-    net, path = _resnet18_file(tmp_path, wrap)
+    net, path = _resnet18_file(tmp_path, None if wrap == "no_fc" else wrap)
+    if wrap == "no_fc":  # a backbone-only checkpoint (classifier stripped) loads too
+        sd = torch.load(path)
+        torch.save({k: v for k, v in sd.items() if not k.startswith("fc.")}, path)
     enc = ResNetEncoder("resnet18", out_channels=8, stage=2, weights=str(path))
     assert torch.equal(enc.stem[0].weight, net.conv1.weight)
     assert torch.equal(enc.stem[1].running_var, net.bn1.running_var)

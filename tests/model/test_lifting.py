@@ -327,3 +327,20 @@ def test_initial_triplane_product_is_not_near_zero_and_gradients_flow():
         assert layer.per_image.sampling_offsets.weight.grad.abs().sum() > 0
         assert layer.per_image.attention_weights.weight.grad.abs().sum() > 0
         assert layer.cross_image.k_proj.weight.grad is not None
+
+
+def test_checkpointed_chunks_give_the_same_values_and_gradients():
+    torch.manual_seed(7)
+    feats = torch.randn(1, 3, 5, 8, 12)
+    K, T = _rig(3)
+    grads = []
+    for ckpt in (False, True):
+        lift = _lifting(query_chunk=20, checkpoint=ckpt).train()
+        f = feats.clone().requires_grad_(True)
+        planes = lift(f, K, T, (H, W))
+        (planes.xy.square().sum() + planes.xz.sum() + planes.yz.sum()).backward()
+        grads.append((planes, f.grad, lift.sets[1].per_image.sampling_offsets.weight.grad))
+    for a, b in zip(grads[0][0], grads[1][0]):
+        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(grads[0][1], grads[1][1])
+    torch.testing.assert_close(grads[0][2], grads[1][2])

@@ -115,8 +115,10 @@ def resolve_weights(weights: str | None, url: str, allow_download: bool, extra_c
     return torch.hub.load_state_dict_from_url(url, map_location="cpu", progress=False)
 
 
-def _load_into(module: nn.Module, sd: dict, where: str) -> None:
+def _load_into(module: nn.Module, sd: dict, where: str, optional_prefixes: tuple[str, ...] = ()) -> None:
+    """Load sd into module; every key must match except missing ones under optional_prefixes."""
     missing, unexpected = module.load_state_dict(sd, strict=False)
+    missing = [k for k in missing if not k.startswith(optional_prefixes)]
     if missing or unexpected:
         raise TritoolError(
             f"pretrained weights do not match the architecture: missing {missing[:5]}, unexpected {unexpected[:5]}",
@@ -179,7 +181,7 @@ class ResNetEncoder(ImageEncoder):
         sd = resolve_weights(weights, RESNET_URLS[arch], allow_download)
         if sd is not None:
             # The classifier head is dropped below; accept checkpoints with or without it.
-            _load_into(net, sd, where=str(weights))
+            _load_into(net, sd, where=str(weights), optional_prefixes=("fc.",))
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool)
         self.stages = nn.Sequential(*[getattr(net, f"layer{i}") for i in range(1, stage + 1)])
         c_stage = self.stages[-1][-1].conv3.out_channels if hasattr(self.stages[-1][-1], "conv3") else \

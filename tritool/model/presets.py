@@ -117,8 +117,10 @@ def _paper() -> ModelConfig:
         encoder=EncoderConfig(backbone="dinov2_small", out_channels=192),
         # Pillar: 8 reference points x 1 offset = 8 samples per head and camera, as BEVFormer's
         # spatial cross-attention (4 z anchors x 2); grid: 4 offsets around the cell centre.
+        # checkpoint: training recomputes each query chunk in backward (only active with grad), so
+        # activation memory stays about one chunk's, even on the dense 442k-query grid.
         lifting=LiftingConfig(variant="pillar", dim=192, heads=8, pillar_points=8, pillar_offsets=1, grid_offsets=4,
-                              sets=2, ffn_dim=768, pe_freqs=7, query_chunk=8192),
+                              sets=2, ffn_dim=768, pe_freqs=7, query_chunk=8192, checkpoint=True),
         render=RenderConfig(),
     )
 

@@ -26,13 +26,15 @@ Conventions (SPEC §1):
     (rgb8, bgr8, rgba8, bgra8, mono8, mono16, 8UC1, 8UC3, 16UC1, bayer_*8, uyvy/yuv422, yuyv/yuv422_yuy2).
   * K and D are taken as given (the image the calibration describes); P/R are not applied.
 
-Topic -> camera: every image topic is a camera, named after its topic without the trailing `image*` /
-`compressed` parts (`/CAM_FRONT/image_rect_compressed` -> `CAM_FRONT`); `camera_map={topic: name}`
+Topic -> camera: every image topic is a camera (except topics with `depth` in their name, e.g.
+image_transport `compressedDepth`: listed as ignored unless named in camera_map), named after its topic
+without the trailing `image*` / `compressed` parts (`/CAM_FRONT/image_rect_compressed` -> `CAM_FRONT`);
+`camera_map={topic: name}`
 overrides (and selects: only the topics it lists). Each image topic takes the calibration topic sharing
 the longest topic prefix (`/CAM_FRONT/camera_info`), else the one whose frame_id matches the images'
 (`calibration_topics={image_topic: calib_topic}` overrides).
 
-Frames: images of different cameras whose stamps lie within `sync_tolerance_ms` (default 20) of a frame's
+Frames: images of different cameras whose stamps lie within `sync_tolerance_ms` (default 50: half a 10 Hz frame period; real rigs spread their shutters over ~45 ms) of a frame's
 first image form one frame; the frame timestamp is the earliest image stamp. Frames missing a camera are
 dropped and counted (describe(): per-camera `unpaired`), not reported as bad records: cameras start and
 stop at slightly different times and drop single images. BadRecords are: undecodable or invalid messages,
@@ -42,12 +44,18 @@ and a truncated or corrupt file (frames before the damage are kept under --skip-
 
 Memory: messages stream in log-time order; only images within `lookahead_s` (default 1.0 s) of the newest
 image stamp are held (plus up to `tf_wait_s` while waiting for the transform to the frame's time), capped at
-`max_pending_mb` (default 256 MB). TF history is pruned behind the emitted frames.
+`max_pending_mb` (default 256 MB). TF history is pruned behind the emitted frames. A file without a
+readable summary (truncated, still being recorded) or without chunk indexes is read linearly in file order
+(the library's own fallback would sort the whole file in memory).
+
+describe()["units"][<file>] holds per-unit statistics (cameras and topics, images seen/used/unpaired/late,
+dropped frames, ignored topics, notes) for the units read in this process (not with --workers > 1).
 
 One unit per MCAP file; scene = file stem (or `scene=` for a single file). Options:
   vehicle_frame="base_link", world_frame=None (auto), camera_map=None, calibration_topics=None,
-  static_tf_topics=None, camera_axes="opencv", sync_tolerance_ms=20, tf_tolerance_ms=50,
-  lookahead_s=1.0, tf_wait_s=2.0, max_pending_mb=256, scene=None.
+  static_tf_topics=None, camera_axes="opencv", sync_tolerance_ms=50, tf_tolerance_ms=50,
+  lookahead_s=1.0, tf_wait_s=2.0, max_pending_mb=256, scene=None, cameras=None (camera names to keep),
+  scenes=None (file stems to keep), tolerance_ms (alias of sync_tolerance_ms, the CLI's --tolerance-ms).
 """
 
 from __future__ import annotations
@@ -372,6 +380,10 @@ def _calib_namespace(topic: str) -> list[str]:
     return parts
 
 
+def _is_depth_topic(topic: str) -> bool:
+    return any("depth" in p.lower() for p in _parts(topic))
+
+
 def camera_names_for(topics: list[str]) -> dict[str, str]:
     """Image topic -> camera name: the topic without trailing image*/compressed parts, made unique."""
     names = {t: (_image_namespace(t) or [t])[-1] for t in topics}
@@ -416,9 +428,15 @@ class McapSource(Source):
     def __init__(self, path: Path, vehicle_frame: str = "base_link", world_frame: str | None = None,
                  camera_map: dict[str, str] | str | None = None, calibration_topics: dict[str, str] | str | None = None,
                  static_tf_topics: list[str] | str | None = None, camera_axes: str = "opencv",
-                 sync_tolerance_ms: float = 20.0, tf_tolerance_ms: float = 50.0, lookahead_s: float = 1.0,
-                 tf_wait_s: float = 2.0, max_pending_mb: float = 256.0, scene: str | None = None, **_):
+                 sync_tolerance_ms: float = 50.0, tf_tolerance_ms: float = 50.0, lookahead_s: float = 1.0,
+                 tf_wait_s: float = 2.0, max_pending_mb: float = 256.0, scene: str | None = None,
+                 cameras: list[str] | str | None = None, scenes: list[str] | str | None = None,
+                 tolerance_ms: float | None = None, **_):
         super().__init__(path)
+        if tolerance_ms is not None:  # the CLI's --tolerance-ms
+            sync_tolerance_ms = tolerance_ms
+        self.camera_filter = _as_list(cameras) or None
+        self.scene_filter = _as_list(scenes) or None
         self.vehicle_frame = str(vehicle_frame)
         self.world_frame = str(world_frame) if world_frame else None
         self.camera_map = _as_map(camera_map, "camera_map")
@@ -446,7 +464,8 @@ class McapSource(Source):
                     return f.read(8) == MCAP_MAGIC
             except OSError:
                 return False
-        return path.is_dir() and any(path.rglob("*.mcap"))
+        # cheap: this folder and its children only (units() searches the whole tree)
+        return path.is_dir() and (any(path.glob("*.mcap")) or any(path.glob("*/*.mcap")))
 
     def _files(self) -> list[Path]:
         if self.path.is_file():
@@ -469,6 +488,12 @@ class McapSource(Source):
             else:
                 scene = str(Path(rel).with_suffix("")).replace("/", "_")
             out.append(Unit(id=rel, scenes=(scene,), files=(str(f),)))
+        if self.scene_filter:
+            names = [u.scenes[0] for u in out]
+            unknown = sorted(set(self.scene_filter) - set(names))
+            if unknown:
+                raise TritoolError(f"unknown scene(s) {unknown}; this source has {names}", self.path)
+            out = [u for u in out if u.scenes[0] in self.scene_filter]
         return out
 
     def describe(self) -> dict:
@@ -484,6 +509,8 @@ class McapSource(Source):
         }
         if self.camera_map:
             d["camera_map"] = self.camera_map
+        if self.camera_filter:
+            d["cameras"] = self.camera_filter
         if self._stats:
             d["units"] = self._stats
         return d
@@ -687,14 +714,31 @@ class _UnitReader:
             info.kind = "image" if "Image" in name else ("calib" if "CameraInfo" in name else "tf")
             info.problem = f"ROS 1 messages ({name}, encoding {enc}) are not supported; convert the log to ROS 2"
         mapped = self.src.camera_map is not None and channel.topic in self.src.camera_map
+        where = f"{self.path} topic {channel.topic}"
+        self.channels[channel.id] = info
+        if mapped and info.kind in ("calib", "tf"):
+            yield BadRecord(where, f"camera_map names topic {channel.topic!r} but its schema {name!r} is not an "
+                                   f"image schema we read ({sorted(IMAGE_SCHEMAS)})")
+        elif mapped and info.kind is None:
+            info.kind = "image"
+            info.problem = (f"camera_map names topic {channel.topic!r} but its schema {name or '(none)'!r} "
+                            f"(encoding {enc}) is not an image schema we read ({sorted(IMAGE_SCHEMAS)})")
+        # Image topics that are not cameras of this unit: ignored quietly (listed in describe()).
+        skip = None
         if info.kind is None:
-            if mapped:
-                info.kind = "image"
-                info.problem = (f"camera_map names topic {channel.topic!r} but its schema {name or '(none)'!r} "
-                                f"(encoding {enc}) is not an image schema we read ({sorted(IMAGE_SCHEMAS)})")
-            else:
-                self.ignored[channel.topic] = name or f"(no schema, {enc})"
-        if info.kind and not info.problem:
+            skip = name or f"(no schema, {enc})"
+        elif info.kind == "image" and not mapped:
+            if self.src.camera_map is not None:
+                skip = f"{name} (not in camera_map)"
+            elif _is_depth_topic(channel.topic):  # image_transport compressedDepth, depth cameras
+                skip = f"{name} (depth image; name it in camera_map to read it anyway)"
+            elif self.counts is not None and self.counts.get(channel.id, 1) == 0:
+                skip = f"{name} (no messages)"
+        if skip is not None:
+            info.kind = None
+            self.ignored[channel.topic] = skip
+            return
+        if not info.problem:
             if enc == "json" and info.family == "foxglove":
                 info.json = True
                 info.decoder = json.loads
@@ -709,26 +753,17 @@ class _UnitReader:
                 info.problem = f"message encoding {enc!r} not supported for {name} (need protobuf, json or cdr)"
         if info.kind == "tf":
             info.static = channel.topic in self.src.static_tf_topics or channel.topic.rstrip("/").endswith("tf_static")
-        self.channels[channel.id] = info
-        if info.kind == "image":
-            if self.src.camera_map is not None and not mapped:
-                info.kind = None
-                self.ignored[channel.topic] = f"{name} (not in camera_map)"
-            elif self.counts is not None and self.counts.get(channel.id, 1) == 0:
-                self.ignored[channel.topic] = f"{name} (no messages)"
-            elif channel.topic not in self.cameras:
-                self._add_camera(channel.topic)
+        if info.kind == "image" and channel.topic not in self.cameras:
+            self._add_camera(channel.topic)
         elif info.kind == "calib" and not info.problem:
             self.calib_topics.add(channel.topic)
             self._pair_calibrations()
         if info.problem:
-            info_where = f"{self.path} topic {channel.topic}"
-            if info.kind == "image" and channel.topic in self.cameras:
+            if info.kind == "image":
                 self.excluded.add(channel.topic)
-                yield BadRecord(info_where, f"camera {self.cameras[channel.topic].name}: {info.problem}; "
-                                            "camera left out")
+                yield BadRecord(where, f"camera {self.cameras[channel.topic].name}: {info.problem}; camera left out")
             else:
-                yield BadRecord(info_where, info.problem)
+                yield BadRecord(where, info.problem)
 
     def _add_camera(self, topic: str):
         self.cameras[topic] = _Camera(name="", topic=topic)
@@ -750,12 +785,13 @@ class _UnitReader:
             info = self.channels[channel.id]
         if not info.kind or info.problem:
             return
+        if info.kind == "image" and (channel.topic in self.excluded or
+                                     (self.rig is not None and channel.topic not in self.rig)):
+            return  # a camera left out of this unit: not even decoded
         where = f"{self.path} topic {channel.topic} log_time {message.log_time}"
         try:
             obj = info.decoder(message.data)
             if info.kind == "image":
-                if channel.topic in self.excluded or (self.rig is not None and channel.topic not in self.rig):
-                    return
                 img = _image(obj, info.family, info.subkind, info.json)
             elif info.kind == "calib":
                 cal = _calibration(obj, info.family)
@@ -813,8 +849,12 @@ class _UnitReader:
         self.max_pending_images = max(self.max_pending_images, sum(len(p.images) for p in self.pending))
 
     # ------------------------------------------------------------------------------- emitting
+    def _wanted(self, topic: str) -> bool:
+        f = self.src.camera_filter
+        return topic not in self.excluded and (not f or self.cameras[topic].name in f)
+
     def _needed_chains(self) -> list[tuple[str, str]]:
-        topics = self.rig if self.rig is not None else [t for t in self.cameras if t not in self.excluded]
+        topics = self.rig if self.rig is not None else [t for t in self.cameras if self._wanted(t)]
         v = self.src.vehicle_frame
         chains = [(v, self._frame_id(t)) for t in topics if self._frame_id(t)]
         world = self.world if self.rig is not None else (self.src.world_frame or self._auto_world())
@@ -864,6 +904,7 @@ class _UnitReader:
                 return
             self.pending.pop(0)
             self.pending_bytes -= g.nbytes
+            self.tf.prune(g.anchor - self.src.sync_tolerance_ns - self.src.tf_tolerance_ns - 1_000_000_000)
             if self.rig is None:
                 yield from self._decide_rig()
             yield from self._emit(g)
@@ -883,8 +924,14 @@ class _UnitReader:
                     yield BadRecord(f"{self.path} topic {t}",
                                     f"camera_map names topic {t!r}, which this file does not have "
                                     f"(image topics: {sorted(self.cameras) or 'none'})")
+        if self.src.camera_filter:
+            names = [c.name for c in self.cameras.values()]
+            unknown = [n for n in self.src.camera_filter if n not in names]
+            if unknown:
+                yield BadRecord(str(self.path), f"cameras={self.src.camera_filter} names camera(s) {unknown} this file "
+                                                f"does not have (cameras: {names})")
         for t, cam in self.cameras.items():
-            if t in self.excluded:
+            if not self._wanted(t):
                 continue
             where = f"{self.path} topic {t}"
             if cam.images == 0 and self.n_messages and self.counts is None:
@@ -949,7 +996,6 @@ class _UnitReader:
         yield Frame(scene=self.scene, frame_index=self.n_frames, timestamp_ns=ts, T_world_ego=T_world_ego,
                     cameras=cams, source_ref=where)
         self.n_frames += 1
-        self.tf.prune(ts - self.src.tf_tolerance_ns - 1_000_000_000)
 
     def _camera(self, topic: str, img: _Img, where: str) -> CameraImage:
         cam = self.cameras[topic]

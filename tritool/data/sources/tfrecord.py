@@ -21,6 +21,24 @@ _MASK_DELTA = 0xA282EAD8
 # A length above this is treated as corruption rather than attempted (a Waymo frame is ~1-10 MB).
 MAX_RECORD_BYTES = 1 << 31
 
+_TABLE = []
+for _i in range(256):
+    _c = _i
+    for _ in range(8):
+        _c = (_c >> 1) ^ 0x82F63B78 if _c & 1 else _c >> 1
+    _TABLE.append(_c)
+del _i, _c
+
+
+def crc32c_py(data: bytes) -> int:
+    """CRC32C (Castagnoli, reflected 0x82F63B78), table-driven pure Python (~5 MB/s)."""
+    crc = 0xFFFFFFFF
+    table = _TABLE
+    for b in bytes(data):
+        crc = table[(crc ^ b) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
 try:  # pragma: no cover - which branch runs depends on the environment
     import google_crc32c as _gcrc
 
@@ -29,21 +47,7 @@ try:  # pragma: no cover - which branch runs depends on the environment
 
     CRC32C_IMPLEMENTATION = f"google-crc32c ({_gcrc.implementation})"
 except ImportError:  # pragma: no cover
-    _TABLE = []
-    for _i in range(256):
-        _c = _i
-        for _ in range(8):
-            _c = (_c >> 1) ^ 0x82F63B78 if _c & 1 else _c >> 1
-        _TABLE.append(_c)
-    del _i, _c
-
-    def crc32c(data: bytes) -> int:
-        crc = 0xFFFFFFFF
-        table = _TABLE
-        for b in bytes(data):
-            crc = table[(crc ^ b) & 0xFF] ^ (crc >> 8)
-        return crc ^ 0xFFFFFFFF
-
+    crc32c = crc32c_py
     CRC32C_IMPLEMENTATION = "pure python table"
 
 

@@ -135,13 +135,16 @@ def parse_cameras(value) -> list[str] | None:
 
 
 class WaymoV1Source(Source):
-    """Options: cameras (names to keep, default all five), verify_crc (default True)."""
+    """Options: cameras (names to keep, default all five), scenes (segment names: files whose name contains
+    one are read), verify_crc (default True)."""
 
     format = "waymo-v1"
 
-    def __init__(self, path: Path, cameras: list[str] | str | None = None, verify_crc: bool = True, **_):
+    def __init__(self, path: Path, cameras: list[str] | str | None = None, verify_crc: bool = True,
+                 scenes: list[str] | str | None = None, **_):
         super().__init__(path)
         self.camera_filter = parse_cameras(cameras)
+        self.scene_filter = parse_cameras(scenes)
         self.verify_crc = str(verify_crc).lower() not in ("0", "false", "no")
         if self.camera_filter:
             unknown = sorted(set(self.camera_filter) - set(CAMERA_IDS))
@@ -152,8 +155,11 @@ class WaymoV1Source(Source):
     def detect(cls, path: Path) -> bool:
         path = Path(path)
         if path.is_file():
-            return path.suffix in SUFFIXES or ".tfrecord" in path.name
-        return path.is_dir() and any(_files(path))
+            return _is_tfrecord(path)
+        if not path.is_dir():
+            return False
+        # cheap: this folder and its children only (units() searches the whole tree)
+        return any(p.is_file() and _is_tfrecord(p) for pat in ("*", "*/*") for p in path.glob(pat))
 
     def _files(self) -> list[Path]:
         if self.path.is_file():
@@ -165,6 +171,12 @@ class WaymoV1Source(Source):
         for f in self._files():
             uid = f.name if self.path.is_file() else str(f.relative_to(self.path))
             out.append(Unit(id=uid, files=(str(f),)))
+        if self.scene_filter:  # Waymo files are named segment-<context.name>_with_camera_labels.tfrecord
+            keep = [u for u in out if any(s in Path(u.id).name for s in self.scene_filter)]
+            unknown = [s for s in self.scene_filter if not any(s in Path(u.id).name for u in out)]
+            if unknown:
+                raise TritoolError(f"no TFRecord file name contains scene(s) {unknown}", self.path)
+            out = keep
         return out
 
     def describe(self) -> dict:
@@ -255,5 +267,9 @@ class WaymoV1Source(Source):
         )
 
 
+def _is_tfrecord(p: Path) -> bool:
+    return p.suffix in SUFFIXES or ".tfrecord" in p.name
+
+
 def _files(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.rglob("*") if p.is_file() and (p.suffix in SUFFIXES or ".tfrecord" in p.name))
+    return sorted(p for p in folder.rglob("*") if p.is_file() and _is_tfrecord(p))

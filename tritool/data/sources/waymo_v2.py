@@ -56,7 +56,8 @@ def _parquet(path: Path):
     import pyarrow.parquet as pq
 
     try:
-        return pq.ParquetFile(str(path))
+        # Buffered page reads, no pre-buffering: a huge row group is not read into memory at once.
+        return pq.ParquetFile(str(path), buffer_size=8 << 20, pre_buffer=False)
     except OSError as e:
         raise TritoolError(f"cannot open ({e.strerror or 'not a Parquet file'})", path) from None
     except Exception as e:  # pyarrow raises ArrowInvalid for a corrupt footer
@@ -131,15 +132,16 @@ def read_calibrations(path: str | Path) -> dict[int, dict]:
 
 
 class WaymoV2Source(Source):
-    """Options: cameras (names to keep, default all), segments (names to keep, default all)."""
+    """Options: cameras (names to keep, default all), segments or scenes (segment names to keep, default all),
+    batch_rows (camera_image rows per read batch, default 16)."""
 
     format = "waymo-v2"
 
     def __init__(self, path: Path, cameras: list[str] | str | None = None, segments: list[str] | str | None = None,
-                 batch_rows: int = 16, **_):
+                 scenes: list[str] | str | None = None, batch_rows: int = 16, **_):
         super().__init__(path)
         self.camera_filter = parse_cameras(cameras)
-        self.segment_filter = parse_cameras(segments)
+        self.segment_filter = parse_cameras(segments) or parse_cameras(scenes)  # a segment is a scene
         self.batch_rows = int(batch_rows)
         if self.camera_filter:
             unknown = sorted(set(self.camera_filter) - set(CAMERA_IDS))

@@ -36,6 +36,12 @@ SAMPLE_SCENES: tuple[tuple[str, int], ...] = (("synth-0000", 0), ("synth-0001", 
 SAMPLE_FRAMES = 16
 SAMPLE_JPEG_QUALITY = 90
 HELD_OUT_SCENE = SAMPLE_SCENES[-1][0]
+# The MCAP and Waymo-v2 copies hold one training scene (the size budget is 15 MB for all of sample_data/).
+LAYOUT_COPY_SCENE = SAMPLE_SCENES[0][0]
+# Waymo camera ids for the synthetic rig: the five Waymo names where the mount matches, 6 and 7 beyond them
+# (the Waymo reader names those CAMERA_6 / CAMERA_7).
+WAYMO_IDS = {"CAM_FRONT_WIDE": 1, "CAM_FRONT_LEFT": 2, "CAM_FRONT_RIGHT": 3, "CAM_REAR_LEFT": 4,
+             "CAM_REAR_RIGHT": 5, "CAM_FRONT_TELE": 6, "CAM_REAR": 7}
 
 
 def encode_depth_png(depth_m: np.ndarray, scale: float = DEFAULT_DEPTH_SCALE) -> bytes:
@@ -178,6 +184,9 @@ def write_sample_data(
     (nus / _MARKER).write_text(json.dumps({"generator_version": GENERATOR_VERSION,
                                            "scenes": [list(s) for s in scenes]}, sort_keys=True) + "\n")
     files = sorted(p for p in nus.rglob("*") if p.is_file())
+    layouts = {}
+    if LAYOUT_COPY_SCENE in frames_by_scene:
+        layouts = _write_layout_copies(out_dir, frames_by_scene[LAYOUT_COPY_SCENE])
     return {
         "nuscenes": {
             "path": str(nus),
@@ -187,6 +196,32 @@ def write_sample_data(
             "files": len(files),
             "bytes": sum(p.stat().st_size for p in files),
         },
+        **layouts,
         "held_out_scene": HELD_OUT_SCENE if HELD_OUT_SCENE in frames_by_scene else sorted(frames_by_scene)[-1],
         "image_hw": [int(image_hw[0]), int(image_hw[1])],
     }
+
+
+def _write_layout_copies(out_dir: Path, frames: list[Frame]) -> dict:
+    """The same scene as an MCAP log (Foxglove protobuf) and as a Waymo v2 Parquet layout (no depth)."""
+    import dataclasses
+
+    from .write_mcap import write_mcap
+    from .write_waymo_v2 import write_waymo_v2
+
+    plain = [dataclasses.replace(f, cameras=[dataclasses.replace(c, depth_bytes=None, depth_scale=0.0)
+                                             for c in f.cameras]) for f in frames]
+    out = {}
+    mdir = out_dir / "mcap"
+    _clear_ours(mdir)
+    mdir.mkdir(parents=True, exist_ok=True)
+    mpath = write_mcap(plain, mdir / f"{frames[0].scene}.mcap", encoding="protobuf")
+    (mdir / _MARKER).write_text(json.dumps({"generator_version": GENERATOR_VERSION}, sort_keys=True) + "\n")
+    out["mcap"] = {"path": str(mpath), "bytes": Path(mpath).stat().st_size}
+    wdir = out_dir / "waymo_v2"
+    _clear_ours(wdir)
+    write_waymo_v2(plain, wdir, camera_ids=WAYMO_IDS)
+    (wdir / _MARKER).write_text(json.dumps({"generator_version": GENERATOR_VERSION, "camera_ids": WAYMO_IDS},
+                                           sort_keys=True) + "\n")
+    out["waymo_v2"] = {"path": str(wdir), "bytes": sum(p.stat().st_size for p in wdir.rglob("*") if p.is_file())}
+    return out

@@ -34,7 +34,11 @@ INTRINSIC_FIELDS = ("f_u", "f_v", "c_u", "c_v", "k1", "k2", "p1", "p2", "k3")
 def _write(table: pa.Table, path: Path, row_group_size: int | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, row_group_size=row_group_size)
+        # JPEG column: no dictionary and small pages. pyarrow would otherwise put every image of a row group
+        # in one dictionary page (or one data page: it checks the page size every `write_batch_size` rows),
+        # which any reader must then hold in memory at once.
+        dict_cols = [c for c in table.column_names if not c.endswith(".image")]
+        pq.write_table(table, tmp, row_group_size=row_group_size, use_dictionary=dict_cols, write_batch_size=4)
 
 
 def write_waymo_v2(frames: list[Frame], out_dir: str | Path, segment: str | None = None,

@@ -1,80 +1,118 @@
-"""Triplane features at points for the renderer: `sample_triplane` or a faster, numerically identical path.
+"""Triplane features at points for the renderer: `sample_triplane`, or a faster path with the same numbers.
 
-Why a second path: on CPU, grid_sample's backward scatters into the (channels-first) plane one channel at a
-time and parallelises over the batch only, so with B = 1 the paper-size render backward spends ~20 s in
-it (benchmarks/render.py). Bilinear sampling with zero padding is a 4-tap weighted sum of plane rows, which
-`F.embedding_bag(mode="sum", per_sample_weights=...)` does on a channels-last (cells, D) table, with a
-vectorised, multi-threaded backward into that table (5-10x faster here).
+Why a second path: on CPU, grid_sample's backward scatters into the channels-first plane one channel at a
+time and parallelises over the batch only, so with B = 1 the paper-size step spends ~20 s there
+(benchmarks/render.py). Bilinear sampling with zero padding is a 4-tap weighted sum of plane rows:
+forward = `F.embedding_bag(mode="sum", per_sample_weights=...)` on a channels-last (cells, D) table,
+backward = one sparse (cells x points) @ (points x D) product per plane. The autograd function saves only
+the taps (144 bytes per point for the three planes) and recomputes the three samples in backward, instead of
+keeping three (points, D) tensors for the product's gradient.
 
-`sample_triplane_gather` reproduces grid_sample(bilinear, zeros, align_corners=False) exactly, including
-the width/height axis convention of tritool.model.triplane (tests/model/test_render.py compares values and
-plane gradients with `sample_triplane`). It gives no gradient with respect to the point coordinates
-(the renderer's sample points are constants); `triplane_features` falls back to `sample_triplane` when
-they require one.
+`sample_triplane_gather` reproduces grid_sample(bilinear, zeros, align_corners=False) and the axis
+convention of tritool.model.triplane (P_xy rows x / columns y, P_xz rows x / columns z, P_yz rows y /
+columns z); tests/model/test_render.py compares its values and plane gradients with `sample_triplane`.
+It gives no gradient with respect to the point coordinates (the renderer's sample points are constants);
+`triplane_features` falls back to `sample_triplane` when they require one.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 from tritool.model.triplane import Triplane, sample_triplane
 
 PLANE_SAMPLERS = ("gather", "grid_sample")
+# (row axis, column axis) of each plane, in Triplane order
+PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 
 
 def plane_table(plane: torch.Tensor) -> torch.Tensor:
-    """(B, D, R, C) channels-first plane -> (B*R*C, D) rows, row index b*R*C + r*C + c."""
+    """(B, D, R, C) channels-first plane -> contiguous (B*R*C, D) rows, row index b*R*C + r*C + c."""
     B, D, R, C = plane.shape
-    return plane.permute(0, 2, 3, 1).reshape(B * R * C, D)
+    return plane.permute(0, 2, 3, 1).contiguous().reshape(B * R * C, D)
 
 
-def bilinear_taps(n_rows: torch.Tensor, n_cols: torch.Tensor, rows: int, cols: int
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """grid_sample(align_corners=False, padding zeros) as 4 taps per point.
+def bilinear_taps(n_xyz: torch.Tensor, sizes: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The 4 bilinear taps of each point on each plane, as grid_sample(align_corners=False, zeros) takes them.
 
-    n_rows, n_cols (B, M) normalised coords -> indices (B, M, 4) into the plane's (b, r, c) rows (batch offset
-    included) and weights (B, M, 4); taps outside the plane get weight 0 (and a valid dummy index).
+    n_xyz (B, M, 3) normalised coords, sizes (Sx, Sy, Sz) -> idx (3, B*M, 4) int64 rows of each plane's
+    `plane_table` (batch offset included), w (3, B*M, 4). Taps outside a plane get weight 0 (and a valid
+    index), which is grid_sample's zero padding.
     """
-    B, M = n_rows.shape
-    # align_corners=False: n = -1 is the left edge of pixel 0, so pixel centre c sits at (2c + 1) / C - 1.
-    y = ((n_rows + 1.0) * rows - 1.0) * 0.5
-    x = ((n_cols + 1.0) * cols - 1.0) * 0.5
-    y0f, x0f = torch.floor(y), torch.floor(x)
-    wy1, wx1 = y - y0f, x - x0f
-    wy0, wx0 = 1.0 - wy1, 1.0 - wx1
-    y0, x0 = y0f.long(), x0f.long()
-    ys = torch.stack([y0, y0, y0 + 1, y0 + 1], dim=-1)
-    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], dim=-1)
-    w = torch.stack([wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1], dim=-1)
-    valid = (ys >= 0) & (ys < rows) & (xs >= 0) & (xs < cols)
-    base = (torch.arange(B, device=n_rows.device) * (rows * cols))[:, None, None]
-    idx = torch.where(valid, base + ys.clamp(0, rows - 1) * cols + xs.clamp(0, cols - 1), base)
-    return idx, w * valid
+    B, M, _ = n_xyz.shape
+    S = torch.tensor(sizes, dtype=n_xyz.dtype, device=n_xyz.device)
+    # align_corners=False: n = -1 is the outer edge of cell 0, so cell centre i sits at n = (2i + 1) / S - 1.
+    c = ((n_xyz.reshape(B * M, 3) + 1.0) * S - 1.0) * 0.5
+    c0 = torch.floor(c)
+    f1 = c - c0
+    i0 = c0.long()
+    i1 = i0 + 1
+    S_long = S.long()
+    w0 = (1.0 - f1) * ((i0 >= 0) & (i0 < S_long))
+    w1 = f1 * ((i1 >= 0) & (i1 < S_long))
+    i0 = torch.minimum(i0.clamp(min=0), S_long - 1)
+    i1 = torch.minimum(i1.clamp(min=0), S_long - 1)
+    batch = torch.arange(B, device=n_xyz.device).repeat_interleave(M)
+    idx, w = [], []
+    for r, col in PLANE_AXES:
+        R, C = sizes[r], sizes[col]
+        base = batch * (R * C)
+        rows0, rows1 = base + i0[:, r] * C, base + i1[:, r] * C
+        idx.append(torch.stack([rows0 + i0[:, col], rows0 + i1[:, col], rows1 + i0[:, col], rows1 + i1[:, col]], -1))
+        w.append(torch.stack([w0[:, r] * w0[:, col], w0[:, r] * w1[:, col], w1[:, r] * w0[:, col],
+                              w1[:, r] * w1[:, col]], -1))
+    return torch.stack(idx), torch.stack(w)
 
 
-def _sample_table(table: torch.Tensor, rows: int, cols: int, n_rows: torch.Tensor, n_cols: torch.Tensor
-                  ) -> torch.Tensor:
-    """table (B*R*C, D) from `plane_table`; coords (B, M) -> (B, M, D)."""
-    B, M = n_rows.shape
-    idx, w = bilinear_taps(n_rows.detach(), n_cols.detach(), rows, cols)
-    out = F.embedding_bag(idx.reshape(B * M, 4), table, per_sample_weights=w.reshape(B * M, 4).to(table.dtype),
-                          mode="sum")
-    return out.reshape(B, M, -1)
+def _gather(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """sum_k w[p, k] table[idx[p, k]]: (P, D)."""
+    return F.embedding_bag(idx, table, per_sample_weights=w.to(table.dtype), mode="sum")
+
+
+def _scatter(idx: torch.Tensor, w: torch.Tensor, grad: torch.Tensor, rows: int) -> torch.Tensor:
+    """Adjoint of `_gather`: grad_table[r] = sum over taps (p, k) with idx[p, k] = r of w[p, k] grad[p]."""
+    P = idx.shape[0]
+    points = torch.arange(P, device=idx.device).repeat_interleave(idx.shape[1])
+    A = torch.sparse_coo_tensor(torch.stack([idx.reshape(-1), points]), w.reshape(-1).to(grad.dtype), (rows, P),
+                                check_invariants=False)
+    return torch.sparse.mm(A, grad)
+
+
+class _TriplaneGatherProduct(torch.autograd.Function):
+    """f = gather(xy) * gather(xz) * gather(yz); backward recomputes the three gathers from the saved taps."""
+
+    @staticmethod
+    def forward(ctx, t_xy, t_xz, t_yz, idx, w):
+        tables = (t_xy, t_xz, t_yz)
+        ctx.save_for_backward(t_xy, t_xz, t_yz, idx, w)
+        return _gather(tables[0], idx[0], w[0]) * _gather(tables[1], idx[1], w[1]) * _gather(tables[2], idx[2], w[2])
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        t_xy, t_xz, t_yz, idx, w = ctx.saved_tensors
+        tables = (t_xy, t_xz, t_yz)
+        a, b, c = (_gather(tables[k], idx[k], w[k]) for k in range(3))
+        gc_ = grad * c
+        grads = (gc_ * b, gc_ * a, grad * a * b)  # d/da, d/db, d/dc of a*b*c
+        out = [_scatter(idx[k], w[k], grads[k], tables[k].shape[0]) if ctx.needs_input_grad[k] else None
+               for k in range(3)]
+        return out[0], out[1], out[2], None, None
 
 
 def sample_triplane_gather(planes: Triplane, n_xyz: torch.Tensor, tables: tuple[torch.Tensor, ...] | None = None
                            ) -> torch.Tensor:
-    """Same as tritool.model.triplane.sample_triplane (B, M, 3) -> (B, M, D), via embedding_bag.
+    """Same as tritool.model.triplane.sample_triplane: n_xyz (B, M, 3) -> (B, M, D), zeros outside the box.
 
-    `tables` = the three `plane_table`s when the caller reuses them across point chunks.
+    `tables` = the three `plane_table`s, when the caller reuses them across point chunks.
     """
-    (sx, sy), sz = planes.xy.shape[2:], planes.xz.shape[3]
-    t_xy, t_xz, t_yz = tables if tables is not None else tuple(plane_table(p) for p in planes)
-    nx, ny, nz = n_xyz.unbind(-1)
-    # P_xy rows are x, columns y; P_xz rows x, columns z; P_yz rows y, columns z (triplane.py layout).
-    return (_sample_table(t_xy, sx, sy, nx, ny) * _sample_table(t_xz, sx, sz, nx, nz)
-            * _sample_table(t_yz, sy, sz, ny, nz))
+    B, M, _ = n_xyz.shape
+    tables = tables if tables is not None else tuple(plane_table(p) for p in planes)
+    idx, w = bilinear_taps(n_xyz.detach(), planes.shape_xyz)
+    f = _TriplaneGatherProduct.apply(*tables, idx, w)
+    return f.reshape(B, M, -1)
 
 
 def triplane_features(planes: Triplane, n_xyz: torch.Tensor, method: str = "gather",
