@@ -45,8 +45,8 @@ TARGETS = {
 def make_rays(n_rays: int, seed: int = 0):
     """(1, n_rays, 3) origins and dirs from a 7-camera rig at 320x512, uniformly random pixels."""
     import torch
-
     from lifting import make_rig  # the shared rig (benchmarks/lifting.py)
+
     from tritool.model.render.rays import camera_rays, sample_random_pixels
 
     H, W = 320, 512
@@ -64,19 +64,24 @@ def run_case(case: dict) -> dict:
     import torch
 
     torch.set_num_threads(case["threads"])
+    dev = torch.device(case.get("device", "cpu"))
+    cuda = dev.type == "cuda"
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
     from tritool.geometry.grid import GridSpec
-    from tritool.model.render import Renderer, RenderConfig
+    from tritool.model.render import RenderConfig, Renderer
     from tritool.model.triplane import Triplane
 
     def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
-    a = torch.randn(1024, 1024)
+    a = torch.randn(1024, 1024, device=dev)
     for _ in range(2):
         a @ a
+    sync()
     t = time.perf_counter()
     for _ in range(10):
         a @ a
+    sync()
     matmul_s = (time.perf_counter() - t) / 10
     del a
 
@@ -86,25 +91,31 @@ def run_case(case: dict) -> dict:
     sx, sy, sz = grid.shape
     torch.manual_seed(0)
     # planes around 1 so their product is O(1), as an encoder's normalised output would be
-    leaves = [torch.randn(1, D, a, b).mul_(0.3).add_(1.0).requires_grad_() for a, b in ((sx, sy), (sx, sz), (sy, sz))]
+    leaves = [torch.randn(1, D, a, b, device=dev).mul_(0.3).add_(1.0).requires_grad_()
+              for a, b in ((sx, sy), (sx, sz), (sy, sz))]
     planes = Triplane(*leaves)
     cfg = RenderConfig(n_samples=spec["samples"], plane_sampler=case["sampler"], **case.get("render", {}))
-    renderer = Renderer(cfg, grid, D).train()
-    origins, dirs = make_rays(spec["rays"])
-    target_rgb = torch.rand(1, spec["rays"], 3)
-    target_depth = torch.rand(1, spec["rays"]) * 50
+    renderer = Renderer(cfg, grid, D).train().to(dev)
+    origins, dirs = (x.to(dev) for x in make_rays(spec["rays"]))
+    target_rgb = torch.rand(1, spec["rays"], 3, device=dev)
+    target_depth = torch.rand(1, spec["rays"], device=dev) * 50
     rss_build = rss_mb()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
 
     fwd, bwd, tot, cpu = [], [], [], []
     for i in range(1 + case["repeats"]):
         for p in [*leaves, *renderer.parameters()]:
             p.grad = None
+        sync()
         c0 = time.process_time()
         t0 = time.perf_counter()
         out = renderer(planes, origins, dirs)
         loss = (out["rgb"] - target_rgb).abs().mean() + 0.01 * (out["depth"] - target_depth).abs().mean()
+        sync()
         t1 = time.perf_counter()
         loss.backward()
+        sync()
         t2 = time.perf_counter()
         c1 = time.process_time()
         if i:  # the first step is the warm-up
@@ -126,6 +137,9 @@ def run_case(case: dict) -> dict:
         rss_after_build_mb=rss_build, peak_rss_mb=rss_mb(),
         plane_grad_finite=all(bool(torch.isfinite(p.grad).all()) for p in leaves),
     )
+    if cuda:
+        res["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
+        res["device_name"] = torch.cuda.get_device_name()
     return res
 
 
@@ -138,6 +152,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="CI size: cpu-small, 1 timed repeat")
     ap.add_argument("--repeats", type=int, default=None, help="timed steps after the warm-up (default 3, quick 1)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="RenderConfig override for every case, e.g. point_chunk=65536 or checkpoint=false")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per case")
@@ -164,7 +179,8 @@ def main(argv=None) -> int:
     results, failures = [], []
     for size in sizes:
         for sampler in samplers:
-            case = dict(size=size, sampler=sampler, repeats=repeats, threads=args.threads, render=render)
+            case = dict(size=size, sampler=sampler, repeats=repeats, threads=args.threads, device=args.device,
+                        render=render)
             t = time.perf_counter()
             try:
                 proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(case)], env=env,
@@ -183,13 +199,14 @@ def main(argv=None) -> int:
             print(f"{size:9s} {sampler:11s} {r['rays']} rays x {r['samples_per_ray']}  step {r['step_s']:.2f} s "
                   f"(fwd {r['forward_s']:.2f}, bwd {r['backward_s']:.2f}, cpu {r['cpu_s']:.2f})  "
                   f"{r['rays_per_s']:,.0f} rays/s  peak {r['peak_rss_mb']:.0f} MB "
-                  f"(after build {r['rss_after_build_mb']:.0f})", file=sys.stderr)
+                  f"(after build {r['rss_after_build_mb']:.0f})"
+                  + (f"  cuda peak {r['peak_cuda_mb']:.0f} MB" if "peak_cuda_mb" in r else ""), file=sys.stderr)
     summary = {}
     for size in sizes:
         by = {r["sampler"]: r for r in results if r["size"] == size}
         if "gather" in by and "grid_sample" in by:
             summary[f"{size}_gather_over_grid_sample_step"] = by["gather"]["step_s"] / by["grid_sample"]["step_s"]
-        if size == "paper" and "gather" in by:
+        if size == "paper" and "gather" in by and args.device == "cpu":
             g = by["gather"]
             summary["paper_meets_targets"] = (g["step_s"] <= TARGETS["paper_step_s_2_threads"]
                                               and g["peak_rss_mb"] / 1024 <= TARGETS["paper_peak_gb"])

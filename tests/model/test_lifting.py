@@ -11,6 +11,8 @@ from tritool.geometry.camera import R_WAYMOCAM_CVCAM, make_K
 from tritool.geometry.grid import GridSpec, axis_grid_to_ego, cell_centers_ego
 from tritool.geometry.se3 import make_T
 from tritool.model.lifting import (
+    ChunkGeometry,
+    CrossImageAttention,
     PerImageDeformableAttention,
     TriplaneLifting,
     chunk_geometry,
@@ -186,6 +188,21 @@ def test_segment_softmax_and_sinusoidal_encoding_exact():
     s2 = math.sqrt(0.5)
     expected = [1.0, 0.0, 0.0, -1.0, -s2, -1.0, s2, 0.0, 0.0, 0.0, 0.0, 0.0]
     torch.testing.assert_close(enc[0], torch.tensor(expected), atol=1e-6, rtol=0)
+
+
+def test_cross_image_attention_starts_as_visibility_weighted_mean():
+    torch.manual_seed(2)
+    layer = CrossImageAttention(dim=4, heads=2)
+    query = torch.randn(1, 3, 4)
+    # Query 0 seen by cameras 0 and 2 (1 of 4 and 3 of 4 reference points), query 2 by camera 1 only,
+    # query 1 by none.
+    pairs = torch.tensor([[0, 0, 0], [0, 1, 2], [0, 2, 0]])
+    pair_vis = torch.tensor([0.25, 0.5, 0.75])
+    v = torch.tensor([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0], [-3.0, 2.0, 1.0, 0.0]])
+    geo = ChunkGeometry(None, None, pairs, pair_vis, None, [])
+    out = layer(query, v, geo)
+    fused = torch.stack([0.25 * v[0] + 0.75 * v[2], torch.zeros(4), v[1]])  # weights vis / sum(vis)
+    torch.testing.assert_close(out[0], layer.out_proj(fused))
 
 
 def test_pillar_reference_points_hand_computed():

@@ -10,6 +10,9 @@ from tritool.errors import TritoolError
 from tritool.geometry.se3 import rotation_error
 
 
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def _pose_problem(T, what: str) -> str | None:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
@@ -19,7 +22,7 @@ def _pose_problem(T, what: str) -> str | None:
     err = rotation_error(T[:3, :3])
     if err > 1e-4:
         return f"{what} rotation is not orthonormal (error {err:.2g})"
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if np.abs(T[3] - _LAST_ROW).max() > 1e-8:
         return f"{what} last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
     return None
 

@@ -264,7 +264,7 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
                 group["lr"] = lr_at(step, tc)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
                 out = net(batch["images"], batch["K"], batch["T_ego_cam"], origins.to(dev), dirs.to(dev))
-            loss, parts = loss_fn(out, target, n_rand, tc.lpips_patches, tc.patch_size, target_depth)
+            loss, parts = _loss(loss_fn, out, target, target_depth, n_rand, tc)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
@@ -274,7 +274,7 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
                 mse = torch.mean((out["rgb"][:, :n_rand].float() - target[:, :n_rand]) ** 2)
             now = time.perf_counter()
             dt, t_last = now - t_last, now
-            last = {"step": step, "loss": float(loss), **{k: float(v) for k, v in parts.items()},
+            last = {"step": step, "loss": float(loss.detach()), **{k: float(v) for k, v in parts.items()},
                     "train_psnr": float(-10 * torch.log10(mse.clamp_min(1e-10))), "grad_norm": float(gnorm),
                     "lr": lr_at(step - 1, tc), "step_time_s": dt,
                     "rays_per_s": origins.shape[0] * origins.shape[1] * d.world / max(dt, 1e-9)}
@@ -300,6 +300,20 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
     if interrupted:
         raise KeyboardInterrupt(f"checkpoint saved at step {step}")
     return last
+
+
+def _loss(loss_fn, out: dict, target, target_depth, n_rand: int, tc):
+    """Paper loss: L1 on the random rays, LPIPS on the rendered patches, depth L1 on the random rays."""
+    rgb = out["rgb"].float()
+    B = rgb.shape[0]
+    pred_p = targ_p = None
+    if tc.lpips_patches:
+        P = tc.patch_size
+        pred_p = rgb[:, n_rand:].reshape(B * tc.lpips_patches, P, P, 3).permute(0, 3, 1, 2)
+        targ_p = target[:, n_rand:].reshape(B * tc.lpips_patches, P, P, 3).permute(0, 3, 1, 2)
+    return loss_fn(rgb[:, :n_rand], target[:, :n_rand], pred_p, targ_p,
+                   out["depth"][:, :n_rand].float() if target_depth is not None else None,
+                   target_depth[:, :n_rand] if target_depth is not None else None)
 
 
 def _checkpoint(run_dir, model, optimizer, step, cfg, keep):

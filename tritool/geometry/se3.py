@@ -91,10 +91,14 @@ def transform_points(T_a_b, p_b):
     return (p_b[..., None, :] * T_a_b[..., :3, :3]).sum(-1) + T_a_b[..., :3, 3]
 
 
+_I3 = np.eye(3)
+
+
 def rotation_error(R) -> float:
     """max |R^T R - I| and |det R - 1|: 0 for a proper rotation."""
     R = np.asarray(R, dtype=np.float64)
-    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0)))
+    det = float(np.dot(R[0], np.cross(R[1], R[2])))  # cheaper than np.linalg.det on a hot path
+    return float(max(np.abs(R.T @ R - _I3).max(), abs(det - 1.0)))
 
 
 def is_rigid(T, tol: float = 1e-5) -> bool:

@@ -29,7 +29,8 @@ Variants:
   uniformly in grid space along its cell's orthogonal axis, and writes its own plane cell.
 
 Pixel -> grid_sample coordinates: n = (u + 0.5) / W * 2 - 1 (align_corners=False, pixel centres at
-integers), valid because every ImageEncoder's feature map spans the full image.
+integers), valid because every ImageEncoder's feature map spans the full image (exactly when H and W
+are multiples of a CNN's stride, as in the presets; DinoV2Encoder resizes to a patch multiple itself).
 """
 
 from __future__ import annotations

@@ -2,11 +2,13 @@
 features (product of three bilinear samples) -> decoder -> alpha compositing (+ background).
 
 Memory is bounded twice: rays are processed `ray_chunk` at a time, and inside a chunk the field is queried
-`point_chunk` points at a time. The per-point features (points x D_f, 1.3M x 192 floats = 1 GB for the
-paper's 20k rays x 64 samples, several times over for the three plane samples and their product) are the
-big tensors; with grad enabled and `checkpoint=True` each point chunk keeps only its inputs and
-rgb/density for backward and recomputes the rest there (one extra field forward; without it backward
-would hold all chunks' features at once, so chunking alone would not bound training memory).
+`point_chunk` points at a time. The per-point features (points x D_f: 1.3M x 192 floats = 1 GB for the
+paper's 20k rays x 64 samples, several times over for the three plane samples, their product and the MLP)
+are the big tensors. With grad enabled and `checkpoint=True` each point chunk keeps only its inputs and
+rgb/density for backward and recomputes the rest there (one extra field forward); without it backward
+would hold every chunk's features at once, so chunking alone would not bound training memory.
+The plane sampler "gather" (render/features.py) is `sample_triplane` with a CPU-fast backward; "grid_sample"
+calls `sample_triplane` itself.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ class RenderConfig:
     background_freqs: int = 4
     stratified: bool = True  # jitter samples inside their bins in training mode (never in eval)
     ray_chunk: int = 8192  # rays per chunk (summed over the batch)
-    point_chunk: int = 1 << 17  # field queries per chunk (summed over the batch)
+    point_chunk: int = 1 << 15  # field queries per chunk (summed over the batch); ~25 MB of D=192 features
     checkpoint: bool = True  # recompute field chunks in backward instead of storing their features
     plane_sampler: str = "gather"  # "gather" (embedding_bag, fast on CPU) or "grid_sample" (sample_triplane)
 
@@ -51,7 +53,8 @@ class Renderer(nn.Module):
     forward(planes, origins (B, R, 3), dirs (B, R, 3)) -> dict(rgb (B, R, 3) in [0, 1], depth (B, R) expected
     camera depth in metres, opacity (B, R) accumulated alpha). Rays are in the ego frame with dirs of unit
     camera z (tritool.geometry.camera.pixel_rays), so t is camera depth; depth puts the unabsorbed part of a
-    ray at its box exit. Stratified jitter is on in `train()` mode when cfg.stratified.
+    ray at its box exit (rays missing the box: depth 0, opacity 0, rgb = background). Stratified jitter is on
+    in `train()` mode when cfg.stratified.
     """
 
     def __init__(self, cfg: RenderConfig, grid: GridSpec, feat_dim: int):
@@ -106,14 +109,16 @@ class Renderer(nn.Module):
         samples = sample_uniform_grid(origins, dirs, self.grid, cfg.n_samples, cfg.near, stratified=jitter)
         rgb, sigma = self._query_samples(planes, origins, dirs, samples.t)
         t, edges = samples.t, samples.edges
+        # unabsorbed light comes from the box exit; rays that miss the box report depth 0 (no surface)
+        t_bg = torch.where(samples.hit, samples.t_far, torch.zeros_like(samples.t_far))
         if cfg.n_importance > 0:
-            coarse = composite(sigma, rgb, edges, t, samples.t_far)
+            coarse = composite(sigma, rgb, edges, t, t_bg)
             t_fine = sample_importance(edges, coarse.weights, cfg.n_importance, stratified=jitter)
             rgb_f, sigma_f = self._query_samples(planes, origins, dirs, t_fine)
             t, edges, order = merge_samples(t, t_fine, samples.t_near, samples.t_far)
             sigma = torch.cat([sigma, sigma_f], dim=-1).gather(-1, order)
             rgb = torch.cat([rgb, rgb_f], dim=-2).gather(-2, order[..., None].expand(*order.shape, 3))
-        comp = composite(sigma, rgb, edges, t, samples.t_far)
+        comp = composite(sigma, rgb, edges, t, t_bg)
         leftover = (1.0 - comp.opacity)[..., None]
         out_rgb = comp.rgb
         if self.background is not None:

@@ -43,9 +43,9 @@ def ray_box_intersection(origins: torch.Tensor, dirs: torch.Tensor, grid: GridSp
     t0 = (lo - origins) / safe
     t1 = (hi - origins) / safe
     inside = (origins >= lo) & (origins <= hi)
-    big = torch.finfo(origins.dtype).max
-    t_lo = torch.where(parallel, torch.where(inside, -big, big), torch.minimum(t0, t1))
-    t_hi = torch.where(parallel, torch.where(inside, big, -big), torch.maximum(t0, t1))
+    inf = torch.full_like(t0, float("inf"))
+    t_lo = torch.where(parallel, torch.where(inside, -inf, inf), torch.minimum(t0, t1))
+    t_hi = torch.where(parallel, torch.where(inside, inf, -inf), torch.maximum(t0, t1))
     enter = t_lo.amax(dim=-1).clamp(min=near)
     exit_ = t_hi.amin(dim=-1)
     hit = exit_ > enter
@@ -129,7 +129,7 @@ def sample_importance(edges: torch.Tensor, weights: torch.Tensor, n: int, strati
     cdf = torch.cat([torch.zeros_like(pdf[..., :1]), pdf.cumsum(dim=-1)], dim=-1).clamp(max=1.0)
     shape = cdf.shape[:-1] + (n,)
     jitter = torch.rand(shape, generator=generator, dtype=cdf.dtype, device=cdf.device) if stratified else 0.5
-    u = (torch.arange(n, dtype=cdf.dtype, device=cdf.device) + jitter) / n
+    u = ((torch.arange(n, dtype=cdf.dtype, device=cdf.device) + jitter) / n).expand(shape)
     return interp_monotone(u, cdf, edges.detach())
 
 

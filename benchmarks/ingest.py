@@ -1,0 +1,115 @@
+"""Ingest throughput against `cp` of the same source files, measured in the same run (issue 3).
+
+    python benchmarks/ingest.py [--copies 8] [--out result.json] [--quick]
+
+Builds a larger nuScenes layout by writing the bundled synthetic scenes `--copies` times under new scene
+names, and as many MCAP files (Foxglove protobuf). For each layout and for 1 and 2 workers it reports MB/s
+of source image/log bytes for `tritool ingest` and for `cp -r` of the same files to the same disk (the
+physical limit: images pass through unchanged), and their ratio. Page cache is warmed before each timing
+so both read from memory. Target ratio to cp: >= 0.5.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _warm(paths):
+    for p in paths:
+        if p.is_file():
+            p.read_bytes()
+
+
+def _files(root: Path) -> list[Path]:
+    return [p for p in root.rglob("*") if p.is_file()]
+
+
+def _time_cp(src: Path, dst: Path) -> float:
+    _warm(_files(src))
+    t0 = time.perf_counter()
+    subprocess.run(["cp", "-r", str(src), str(dst)], check=True)
+    subprocess.run(["sync"], check=False)
+    return time.perf_counter() - t0
+
+
+def _time_ingest(src: Path, out: Path, fmt: str, workers: int) -> float:
+    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.data.sources import open_source
+
+    _warm(_files(src))
+    t0 = time.perf_counter()
+    ingest(open_source(src, fmt), out, IngestOptions(workers=workers, command="bench"))
+    subprocess.run(["sync"], check=False)
+    return time.perf_counter() - t0
+
+
+def build_sources(tmp: Path, copies: int):
+    from tritool.data.shards import ShardSet
+    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.data.sources import open_source
+    from tritool.data.synthetic.nuscenes_writer import write_nuscenes
+    from tritool.data.synthetic.write_mcap import write_mcap
+
+    base = tmp / "base"
+    ingest(open_source(ROOT / "sample_data" / "nuscenes", "nuscenes"), base, IngestOptions(command="bench"))
+    ds = ShardSet(base)
+    by_scene = {s: list(ds.iter_frames(scenes=[s])) for s in ds.scenes()}
+    frames = {}
+    for k in range(copies):
+        for s, fs in by_scene.items():
+            name = f"{s}-copy{k:02d}"
+            frames[name] = [dataclasses.replace(f, scene=name) for f in fs]
+    nus = tmp / "nuscenes"
+    write_nuscenes(frames, nus)
+    mc = tmp / "mcap"
+    mc.mkdir()
+    for name, fs in list(frames.items())[: max(2, copies)]:
+        write_mcap([dataclasses.replace(f, cameras=[dataclasses.replace(c, depth_bytes=None) for c in f.cameras])
+                    for f in fs], mc / f"{name}.mcap")
+    return nus, mc
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--copies", type=int, default=8)
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--quick", action="store_true", help="CI-sized: 1 copy")
+    a = ap.parse_args(argv)
+    copies = 1 if a.quick else a.copies
+    results = []
+    with tempfile.TemporaryDirectory(dir=ROOT / "runs" if (ROOT / "runs").exists() else None) as t:
+        tmp = Path(t)
+        nus, mc = build_sources(tmp, copies)
+        for fmt, src in (("nuscenes", nus), ("mcap", mc)):
+            mb = sum(p.stat().st_size for p in _files(src)) / 1e6
+            for workers in (1, 2):
+                cp_s = _time_cp(src, tmp / f"cp-{fmt}-{workers}")
+                in_s = _time_ingest(src, tmp / f"shards-{fmt}-{workers}", fmt, workers)
+                results.append({"format": fmt, "workers": workers, "source_mb": mb,
+                                "ingest_mb_s": mb / in_s, "cp_mb_s": mb / cp_s, "ratio_to_cp": cp_s / in_s,
+                                "ingest_s": in_s, "cp_s": cp_s})
+                shutil.rmtree(tmp / f"cp-{fmt}-{workers}")
+                shutil.rmtree(tmp / f"shards-{fmt}-{workers}")
+    report = {"benchmark": "ingest", "baseline": "cp -r of the same source files, same disk, warm cache, same run",
+              "target_ratio": 0.5, "copies": copies, "results": results}
+    for r in results:
+        print(f"{r['format']:9s} workers={r['workers']}  {r['source_mb']:.1f} MB  ingest {r['ingest_mb_s']:.1f} MB/s  "
+              f"cp {r['cp_mb_s']:.1f} MB/s  ratio {r['ratio_to_cp']:.2f}")
+    if a.out:
+        a.out.write_text(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()
