@@ -11,7 +11,6 @@ from tritool.errors import TritoolError
 from tritool.model import lpips_weights
 from tritool.model.losses import ReconstructionLoss, masked_depth_l1
 
-torch.set_num_threads(2)
 
 
 def test_l1_part_exact():

@@ -13,7 +13,6 @@ from tritool.model.render.rays import camera_rays, gather_pixels, image_pixels, 
 from tritool.model.render.sampler import sample_importance
 from tritool.model.triplane import Triplane, sample_triplane
 
-torch.set_num_threads(2)
 
 
 def _rays(origins, dirs, dtype=torch.float64):

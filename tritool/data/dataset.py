@@ -79,6 +79,8 @@ class FrameDataset(torch.utils.data.Dataset):
     def __init__(self, root, split: str = "train", cameras=None, image_hw: tuple[int, int] | None = None,
                  with_depth: bool = False, scenes: list[str] | None = None):
         self.shards = ShardSet(root)
+        if not self.shards.rig:
+            raise TritoolError("shards have no camera calibrations (empty rig in manifest.json)", self.shards.root)
         self.cameras = resolve_cameras(self.shards.camera_names, cameras)
         self.image_hw = image_hw
         self.with_depth = with_depth

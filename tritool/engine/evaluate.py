@@ -26,6 +26,7 @@ from tritool.errors import TritoolError
 from tritool.metrics.image import METRIC_SETTINGS, mean_std, psnr, ssim
 
 METHODS = ("triplane", "mean_colour", "equal_budget")
+SSIM_MIN_SIDE = 11  # skimage's window for gaussian_weights=True, sigma=1.5: 2 * int(3.5 * 1.5 + 0.5) + 1
 
 
 @dataclass
@@ -103,6 +104,10 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
             raise TritoolError(f"{e.message} (checkpoint {ckpt_path.name} was trained on {trained_on})", data) from None
         cam_sets.append((str(spec), cams))
     resolutions = req.resolutions or [tuple(cfg.model.image_hw)]
+    for H, W in resolutions:
+        if min(H, W) < SSIM_MIN_SIDE:
+            raise TritoolError(f"resolution {H}x{W}: SSIM's Gaussian window (sigma 1.5) needs at least "
+                               f"{SSIM_MIN_SIDE} pixels per side")
     if req.split not in ("train", "val", "all"):
         raise TritoolError(f"--split must be train, val or all, got {req.split!r}")
     refs = ds.refs(split=req.split)

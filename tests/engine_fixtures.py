@@ -1,0 +1,23 @@
+"""Tiny trained runs shared by the eval / export / bench tests (a few CPU seconds each)."""
+
+from __future__ import annotations
+
+from tritool.engine.config import get_fit_preset, override_fit
+from tritool.engine.train import fit
+
+TINY = [
+    "image_hw=[16,24]", "feat_dim=8", "grid.sx=8", "grid.sy=8", "grid.sz=4",
+    "encoder.out_channels=8", "encoder.width=8", "lifting.dim=8", "lifting.heads=2", "lifting.ffn_dim=16",
+    "lifting.pillar_points=2", "render.n_samples=8", "render.decoder_hidden=16", "render.background_hidden=8",
+    "train.rays_per_step=64", "train.lpips_patches=0", "train.warmup_steps=2", "train.checkpoint_every=5",
+    "train.log_every=1",
+]
+
+
+def tiny_fit_config(steps: int = 4, extra=()):
+    return override_fit(get_fit_preset("cpu-small"), TINY + [f"train.steps={steps}", *extra])
+
+
+def train_tiny(shards, run_dir, steps: int = 4, extra=()):
+    fit(shards, run_dir, tiny_fit_config(steps, extra))
+    return run_dir

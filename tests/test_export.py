@@ -1,0 +1,112 @@
+"""export-tokens: token shards readable by plain pyarrow, layout/marker, trajectories vs the generator, errors."""
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from tests.data.fixtures import FakeSource
+from tests.engine_fixtures import train_tiny
+from tritool.cli.app import app
+from tritool.data.ingest import IngestOptions, ingest
+from tritool.data.sources import open_source
+from tritool.geometry.se3 import invert_T, yaw_of
+from tritool.tokens import TokenDataset, TriplaneTokenizer
+from tritool.tokens.patchify import TokenLayout
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def synth(repo_root, tmp_path_factory):
+    """The bundled synthetic scene synth-0000 (known ego motion) and a tiny run trained on it."""
+    shards = tmp_path_factory.mktemp("sshards")
+    ingest(open_source(repo_root / "sample_data" / "nuscenes", "nuscenes", scenes=["synth-0000", "synth-0001"]),
+           shards, IngestOptions(val_scenes=["synth-0001"], command="t"))
+    run = train_tiny(shards, tmp_path_factory.mktemp("srun") / "r", steps=2, extra=["train.cams=\"2\""])
+    return shards, run
+
+
+def test_export_continuous_and_trajectory_matches_generator(synth, tmp_path):
+    from tritool.data.synthetic.scene import make_scene
+
+    shards, run = synth
+    out = tmp_path / "tok"
+    res = runner.invoke(app, ["export-tokens", str(run), "--data", str(shards), "--out", str(out), "--patch", "4,4,2",
+                              "--halfplane", "--split", "train", "--cams", "2", "--dtype", "float32",
+                              "--past-s", "0.3", "--future-s", "1.0"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "tokens_manifest.json").read_text())
+    layout = TokenLayout((8, 8, 4), (4, 4, 2), True, 8)
+    assert m["layout"]["counts"] == {"xy": 2, "xz": 2, "yz": 4} == layout.counts()
+    assert m["layout"]["tokens"] == [list(t) for t in layout.table()]
+    assert m["trajectory"]["past_steps"] == 3 and m["trajectory"]["future_steps"] == 10
+    table = pa.ipc.open_file(str(out / m["shards"][0]["file"])).read_all()  # plain pyarrow
+    assert table.num_rows == 16 and table.column("scene")[0].as_py() == "synth-0000"
+    assert len(table.column("tokens_xy")[0].as_py()) == 2 * 8 * 4 * 4
+
+    # trajectory of frame 5 against the analytic ego motion of the generator (seed 0)
+    traj = make_scene(0, "synth-0000").trajectory
+    row = table.slice(5, 1).to_pylist()[0]
+    now = traj.T_world_ego_at_ns(row["timestamp_ns"])
+    ts = table.column("timestamp_ns").to_pylist()
+    xy = np.asarray(row["traj_xy"]).reshape(-1, 2)
+    for k, valid in enumerate(row["traj_valid"]):
+        j = 5 - 3 + k
+        assert valid == (0 <= j < 16)
+        if valid:
+            T = invert_T(now) @ traj.T_world_ego_at_ns(ts[j])
+            np.testing.assert_allclose(xy[k], T[:2, 3], atol=1e-6)
+            assert row["traj_yaw"][k] == pytest.approx(yaw_of(T), abs=1e-6)
+    assert row["traj_valid"] == [True] * 14  # frames 2..15 all exist
+
+    # downstream loader + reference tokenizer
+    ds = TokenDataset(out)
+    tokens, positions, tr = ds[5]
+    assert tokens["xy"].shape == (2, 128) and positions.shape == (8, 3) and tr["xy"].shape == (14, 2)
+    tok = TriplaneTokenizer(layout, d_ar=16)
+    batch = {p: v[None] for p, v in tokens.items()}
+    assert tok(batch).shape == (1, 8, 16)
+
+
+def test_export_resumes_and_bad_inputs(synth, tmp_path):
+    shards, run = synth
+    out = tmp_path / "tok"
+    args = ["export-tokens", str(run), "--data", str(shards), "--out", str(out), "--patch", "4,4,2", "--cams", "2"]
+    assert runner.invoke(app, args).exit_code == 0
+    m1 = json.loads((out / "tokens_manifest.json").read_text())
+    mtimes = {p.name: p.stat().st_mtime_ns for p in out.glob("*.arrow")}
+    assert runner.invoke(app, args).exit_code == 0  # rerun: skips finished scenes
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.arrow")} == mtimes
+    assert json.loads((out / "tokens_manifest.json").read_text())["shards"] == m1["shards"]
+
+    res = runner.invoke(app, [*args[:5], str(tmp_path / "b1"), "--patch", "3,4,2"])
+    assert res.exit_code == 2 and "does not divide" in res.output and not (tmp_path / "b1").exists()
+    res = runner.invoke(app, [*args[:5], str(tmp_path / "b2"), "--patch", "4,4,2", "--mode", "discrete"])
+    assert res.exit_code == 2 and "trained with FSQ" in res.output and not (tmp_path / "b2").exists()
+    missing = json.loads((shards / "manifest.json").read_text())["shards"][0]["file"]
+    (shards / missing).rename(shards / (missing + ".away"))
+    try:
+        res = runner.invoke(app, [*args[:5], str(tmp_path / "b3"), "--patch", "4,4,2"])
+        assert res.exit_code == 2 and "missing" in res.output and missing in res.output
+        assert not (tmp_path / "b3").exists()
+    finally:
+        (shards / (missing + ".away")).rename(shards / missing)
+
+
+def test_discrete_tokens_from_an_fsq_model(tmp_path):
+    shards = tmp_path / "s"
+    ingest(FakeSource(scenes=("a",), n=2), shards, IngestOptions(command="t"))
+    run = train_tiny(shards, tmp_path / "r", steps=2, extra=["fsq_levels=[5,3]"])
+    out = tmp_path / "tok"
+    res = runner.invoke(app, ["export-tokens", str(run), "--data", str(shards), "--out", str(out), "--patch", "4,4,2",
+                              "--mode", "discrete"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "tokens_manifest.json").read_text())
+    assert m["fsq"]["levels"] == [5, 3] and m["dtype"] == "int32"
+    tokens, _, _ = TokenDataset(out)[1]
+    assert tokens["xy"].shape == (4, 16) and tokens["xy"].dtype == torch.int64
+    assert int(tokens["xy"].min()) >= 0 and int(tokens["xy"].max()) < 15

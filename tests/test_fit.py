@@ -1,0 +1,116 @@
+"""tritool fit: exact resume, DDP sync, bad input. Tiny model on tiny synthetic shards."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from tests.data.fixtures import FakeSource
+from tritool.cli.app import app
+from tritool.data.ingest import IngestOptions, ingest
+from tritool.engine.train import StepBatchSampler, DistInfo, fit, lr_at, load_model
+
+from tests.engine_fixtures import TINY, tiny_fit_config
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shards")
+    ingest(FakeSource(scenes=("a", "b", "c"), n=3), d, IngestOptions(val_scenes=["c"], command="t"))
+    return d
+
+
+def tiny(steps=10, extra=()):
+    return tiny_fit_config(steps, extra)
+
+
+def _params(run):
+    return torch.load(run, map_location="cpu", weights_only=False)["model"]
+
+
+def test_resume_is_bit_exact(shards, tmp_path):
+    fit(shards, tmp_path / "straight", tiny(10))
+    cfg5 = tiny(10)
+    # 5 steps, "killed" (Ctrl-C is simulated by stopping at 5 through a hook), then --resume for the rest
+    def stop_at_5(m):
+        if m["step"] == 5:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        fit(shards, tmp_path / "split", cfg5, on_step=stop_at_5)
+    assert sorted(p.name for p in (tmp_path / "split" / "checkpoints").iterdir()) == ["step-0000005.pt"]
+    assert not (tmp_path / "split" / "model.pt").exists()
+    fit(shards, tmp_path / "split", cfg5, resume=True)
+    a, b = _params(tmp_path / "straight" / "model.pt"), _params(tmp_path / "split" / "model.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    log = [json.loads(l) for l in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in log] == list(range(1, 11))
+    straight = [json.loads(l) for l in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["loss"] for m in straight] == [m["loss"] for m in log]
+
+
+def test_run_dir_contents_and_reload(shards, tmp_path):
+    fit(shards, tmp_path / "r", tiny(6, ["train.keep_checkpoints=1"]))
+    cfg = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert cfg["model"]["feat_dim"] == 8 and cfg["train_scenes"] == ["a", "b"] and cfg["cameras"] == ["CAM_FRONT", "CAM_BACK"]
+    assert [p.name for p in (tmp_path / "r" / "checkpoints").iterdir()] == ["step-0000006.pt"]
+    model, fcfg, path = load_model(tmp_path / "r")
+    assert path.name == "model.pt" and fcfg.model.grid.sx == 8
+    m = json.loads((tmp_path / "r" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert {"loss", "l1", "lpips", "train_psnr", "rays_per_s", "step_time_s", "lr"} <= m.keys()
+
+
+def test_sampler_and_schedule():
+    s0 = StepBatchSampler(5, 2, 0, 0, 6, DistInfo(0, 2))
+    s1 = StepBatchSampler(5, 2, 0, 0, 6, DistInfo(1, 2))
+    steps0, steps1 = list(s0), list(s1)
+    # each epoch (5 frames) is covered exactly once across ranks and steps
+    flat = [i for a, b in zip(steps0, steps1) for i in a + b][:10]
+    assert sorted(flat[:5]) == list(range(5)) and sorted(flat[5:10]) == list(range(5))
+    assert list(StepBatchSampler(5, 2, 0, 3, 6, DistInfo(0, 2))) == steps0[3:]  # resume mid-run
+    cfg = tiny(100).train
+    assert lr_at(0, cfg) == pytest.approx(cfg.lr / 2) and lr_at(cfg.steps, cfg) == pytest.approx(cfg.lr * cfg.min_lr_ratio)
+
+
+def test_bad_inputs_clear_errors_and_run_dir_intact(shards, tmp_path):
+    r = CliRunner()
+    args = ["fit", "--data", str(shards), "--out", str(tmp_path / "r"), "--steps", "2"] + sum((["--set", o] for o in TINY), [])
+    res = r.invoke(app, args + ["--cams", "9"])
+    assert res.exit_code == 2 and "only 2 cameras" in res.output
+    res = r.invoke(app, args + ["--cams", "0"])
+    assert res.exit_code == 2 and "at least one camera" in res.output
+    res = r.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    ck = tmp_path / "r" / "checkpoints" / "step-0000002.pt"
+    ck.write_bytes(ck.read_bytes()[:100])  # corrupt
+    before = sorted(p.name for p in (tmp_path / "r").rglob("*"))
+    res = r.invoke(app, ["fit", "--data", str(shards), "--out", str(tmp_path / "r"), "--resume"])
+    assert res.exit_code == 2 and "cannot read checkpoint" in res.output and "step-0000002.pt" in res.output
+    assert sorted(p.name for p in (tmp_path / "r").rglob("*")) == before
+    # shards without calibrations (an empty rig in the manifest)
+    bad = tmp_path / "nocal"
+    bad.mkdir()
+    m = json.loads((shards / "manifest.json").read_text())
+    m["rig"] = []
+    (bad / "manifest.json").write_text(json.dumps(m))
+    res = r.invoke(app, ["fit", "--data", str(bad), "--out", str(tmp_path / "r2")])
+    assert res.exit_code == 2 and "no camera calibrations" in res.output
+    assert not (tmp_path / "r2").exists()
+
+
+def test_ddp_two_cpu_processes_stay_in_sync(shards, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
+           "-m", "tritool", "fit", "--data", str(shards), "--out", str(run), "--steps", "3"]
+    cmd += sum((["--set", o] for o in TINY), [])
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    sync = json.loads((run / "ddp_sync.json").read_text())
+    assert sync["world"] == 2 and sync["param_checksums"][0] == sync["param_checksums"][1]
+    assert (run / "model.pt").exists()
