@@ -104,7 +104,7 @@ def _cpu_small() -> ModelConfig:
         encoder=EncoderConfig(backbone="small_cnn", out_channels=32, stride=4, width=32),
         lifting=LiftingConfig(variant="pillar", dim=32, heads=4, pillar_points=4, pillar_offsets=2, grid_offsets=4,
                               sets=2, ffn_dim=64, pe_freqs=6, query_chunk=4096),
-        render=RenderConfig(),
+        render=RenderConfig(checkpoint=False),  # recomputation costs ~30% of a CPU step; memory is small here
     )
 
 

@@ -85,9 +85,10 @@ class _TriplaneGatherProduct(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, t_xy, t_xz, t_yz, idx, w):
-        tables = (t_xy, t_xz, t_yz)
         ctx.save_for_backward(t_xy, t_xz, t_yz, idx, w)
-        return _gather(tables[0], idx[0], w[0]) * _gather(tables[1], idx[1], w[1]) * _gather(tables[2], idx[2], w[2])
+        # in place on fresh gather outputs: each new (points, D) buffer costs page faults on CPU
+        f = _gather(t_xy, idx[0], w[0])
+        return f.mul_(_gather(t_xz, idx[1], w[1])).mul_(_gather(t_yz, idx[2], w[2]))
 
     @staticmethod
     @once_differentiable
@@ -95,8 +96,12 @@ class _TriplaneGatherProduct(torch.autograd.Function):
         t_xy, t_xz, t_yz, idx, w = ctx.saved_tensors
         tables = (t_xy, t_xz, t_yz)
         a, b, c = (_gather(tables[k], idx[k], w[k]) for k in range(3))
-        gc_ = grad * c
-        grads = (gc_ * b, gc_ * a, grad * a * b)  # d/da, d/db, d/dc of a*b*c
+        # d/da = g b c, d/db = g a c, d/dc = g a b, with two new buffers (a and c are reused)
+        g_c = grad * c
+        g_a = g_c.mul(b)
+        g_b = g_c.mul_(a)
+        g_ab = a.mul_(b).mul_(grad)
+        grads = (g_a, g_b, g_ab)
         out = [_scatter(idx[k], w[k], grads[k], tables[k].shape[0]) if ctx.needs_input_grad[k] else None
                for k in range(3)]
         return out[0], out[1], out[2], None, None

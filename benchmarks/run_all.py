@@ -1,0 +1,63 @@
+"""Every benchmark behind one entry point, one JSON report (`make bench`).
+
+    python benchmarks/run_all.py --out runs/bench.json [--quick] [--only ingest,lifting,...]
+
+Each benchmark runs in its own process (clean peak-memory numbers) and states its baseline:
+  ingest       tritool ingest MB/s vs cp -r of the same files (nuScenes layout, MCAP; 1 and 2 workers)
+  mcap_memory  peak RSS of MCAP ingest vs the import baseline, time vs the mcap library's raw iteration
+  lifting      tokenizer forward (encoder + lifting), grid vs pillar, time and peak memory
+  render       rendering + backward rays/s and peak memory (cpu-small and paper-size planes)
+  eval_export  eval render time per frame vs encode; export frames/s vs JPEG decode alone
+  prefill      tokenizer + decoder prefill, triplane tokens vs 160 patch tokens per image
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+BENCHES = {
+    "ingest": (["ingest.py"], ["--quick"]),
+    "mcap_memory": (["mcap_ingest.py"], ["--mb", "5"]),
+    "lifting": (["lifting.py"], ["--quick"]),
+    "render": (["render.py"], ["--quick"]),
+    "eval_export": (["eval_export.py"], ["--quick"]),
+    "prefill": (["prefill.py"], ["--quick"]),
+}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--quick", action="store_true", help="CI-sized configurations (smoke test)")
+    ap.add_argument("--only", default=None, help="comma-separated subset")
+    a = ap.parse_args(argv)
+    names = a.only.split(",") if a.only else list(BENCHES)
+    report = {"benchmarks": {}, "quick": a.quick}
+    with tempfile.TemporaryDirectory() as t:
+        for name in names:
+            script, quick_args = BENCHES[name]
+            out = Path(t) / f"{name}.json"
+            cmd = [sys.executable, str(HERE / script[0]), "--out", str(out), *(quick_args if a.quick else [])]
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            entry = {"command": " ".join(cmd[1:]), "seconds": time.perf_counter() - t0, "returncode": p.returncode}
+            if p.returncode == 0 and out.exists():
+                entry["result"] = json.loads(out.read_text())
+            else:
+                entry["stderr_tail"] = p.stderr[-2000:]
+            report["benchmarks"][name] = entry
+            print(f"{name}: {'ok' if p.returncode == 0 else 'FAILED'} ({entry['seconds']:.0f} s)", flush=True)
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()
