@@ -54,7 +54,7 @@ def _time_ingest(src: Path, out: Path, fmt: str, workers: int) -> float:
     return time.perf_counter() - t0
 
 
-def build_sources(tmp: Path, copies: int):
+def build_sources(tmp: Path, copies: int, real: Path | None = None):
     from tritool.data.shards import ShardSet
     from tritool.data.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
@@ -62,7 +62,8 @@ def build_sources(tmp: Path, copies: int):
     from tritool.data.synthetic.write_mcap import write_mcap
 
     base = tmp / "base"
-    ingest(open_source(ROOT / "sample_data" / "nuscenes", "nuscenes"), base, IngestOptions(command="bench"))
+    src_root = real if real is not None else ROOT / "sample_data" / "nuscenes"
+    ingest(open_source(src_root, "nuscenes"), base, IngestOptions(command="bench"))
     ds = ShardSet(base)
     by_scene = {s: list(ds.iter_frames(scenes=[s])) for s in ds.scenes()}
     frames = {}
@@ -85,12 +86,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--copies", type=int, default=8)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--quick", action="store_true", help="CI-sized: 1 copy")
+    ap.add_argument("--real", type=Path, default=None,
+                    help="replicate a real nuScenes layout instead (e.g. ../shared/data/nuscenes-one-sample: "
+                         "1600x900 JPEGs of ~150 kB, where per-file overhead matters less)")
     a = ap.parse_args(argv)
     copies = 1 if a.quick else a.copies
     results = []
     with tempfile.TemporaryDirectory(dir=ROOT / "runs" if (ROOT / "runs").exists() else None) as t:
         tmp = Path(t)
-        nus, mc = build_sources(tmp, copies)
+        nus, mc = build_sources(tmp, copies, a.real)
         for fmt, src in (("nuscenes", nus), ("mcap", mc)):
             mb = sum(p.stat().st_size for p in _files(src)) / 1e6
             for workers in (1, 2):
@@ -101,7 +105,7 @@ def main(argv=None) -> dict:
                                 "ingest_s": in_s, "cp_s": cp_s})
                 shutil.rmtree(tmp / f"cp-{fmt}-{workers}")
                 shutil.rmtree(tmp / f"shards-{fmt}-{workers}")
-    report = {"benchmark": "ingest", "baseline": "cp -r of the same source files, same disk, warm cache, same run",
+    report = {"benchmark": "ingest", "source": str(a.real or "sample_data/nuscenes"), "baseline": "cp -r of the same source files, same disk, warm cache, same run",
               "target_ratio": 0.5, "copies": copies, "results": results}
     for r in results:
         print(f"{r['format']:9s} workers={r['workers']}  {r['source_mb']:.1f} MB  ingest {r['ingest_mb_s']:.1f} MB/s  "

@@ -110,3 +110,18 @@ def test_discrete_tokens_from_an_fsq_model(tmp_path):
     tokens, _, _ = TokenDataset(out)[1]
     assert tokens["xy"].shape == (4, 16) and tokens["xy"].dtype == torch.int64
     assert int(tokens["xy"].min()) >= 0 and int(tokens["xy"].max()) < 15
+
+
+def test_readme_waypoint_example_trains_on_exported_tokens(synth, tmp_path, repo_root, capsys):
+    import importlib.util
+
+    shards, run = synth
+    out = tmp_path / "tok"
+    assert runner.invoke(app, ["export-tokens", str(run), "--data", str(shards), "--out", str(out), "--patch", "4,4,2",
+                               "--cams", "2", "--split", "val"]).exit_code == 0
+    spec = importlib.util.spec_from_file_location("train_waypoints", repo_root / "examples" / "train_waypoints.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main([str(out), "--steps", "3"])
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("step")]
+    assert len(lines) == 1 and "waypoint L1" in lines[0]

@@ -41,7 +41,10 @@ class FitConfig:
 
 
 TRAIN_PRESETS = {
-    "cpu-small": TrainConfig(),
+    # cpu-small keeps the paper's L1 weight but gives LPIPS 0.05 on one 32x32 patch: measured on sample_data/
+    # with 500 steps, the paper's 0.5/0.5 reached 17.2 dB held-out PSNR and L1 alone 18.9 dB (LPIPS gradients
+    # slow PSNR down within a CPU budget). The paper preset keeps 0.5 / 0.5.
+    "cpu-small": TrainConfig(steps=1800, rays_per_step=3072, lpips_patches=1, lambda_lpips=0.05),
     "paper": TrainConfig(steps=100_000, frames_per_step=1, rays_per_step=8192, lpips_patches=4, lr=4e-4,
                          warmup_steps=1000, checkpoint_every=2000, num_workers=4),
 }

@@ -132,8 +132,9 @@ def _load_into(module: nn.Module, sd: dict, where: str, optional_prefixes: tuple
 class SmallCNN(ImageEncoder):
     """From-scratch CNN for CPU training: `stride` 4 or 8 (one stride-2 conv per factor 2)."""
 
-    def __init__(self, out_channels: int = 32, stride: int = 4, width: int = 32):
+    def __init__(self, out_channels: int = 32, stride: int = 4, width: int = 32, rgb_skip: bool = False):
         super().__init__()
+        self.rgb_skip = rgb_skip
         if stride not in (4, 8):
             raise ValueError(f"SmallCNN stride must be 4 or 8, got {stride}")
         self.out_channels = out_channels
@@ -153,10 +154,16 @@ class SmallCNN(ImageEncoder):
             ]
             c_in = c_out
         self.body = nn.Sequential(*layers)
-        self.proj = nn.Conv2d(c_in, out_channels, 1)
+        # rgb_skip: the stride-pooled image joins the features before the projection, a direct colour
+        # path from pixels to the triplane (a from-scratch CNN learns it only slowly).
+        self.proj = nn.Conv2d(c_in + (3 if rgb_skip else 0), out_channels, 1)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.proj(self.body(self.normalize(images)))
+        x = self.normalize(images)
+        f = self.body(x)
+        if self.rgb_skip:
+            f = torch.cat([f, F.adaptive_avg_pool2d(x, f.shape[-2:])], dim=1)
+        return self.proj(f)
 
 
 def _groups(c: int) -> int:
@@ -257,7 +264,7 @@ BACKENDS = ("small_cnn", "resnet18", "resnet50", "dinov2_small")
 def build_encoder(cfg) -> ImageEncoder:
     """ImageEncoder from an EncoderConfig (tritool.model.presets)."""
     if cfg.backbone == "small_cnn":
-        return SmallCNN(out_channels=cfg.out_channels, stride=cfg.stride, width=cfg.width)
+        return SmallCNN(out_channels=cfg.out_channels, stride=cfg.stride, width=cfg.width, rgb_skip=cfg.rgb_skip)
     if cfg.backbone in ("resnet18", "resnet50"):
         return ResNetEncoder(cfg.backbone, out_channels=cfg.out_channels, stage=cfg.resnet_stage,
                              weights=cfg.weights, allow_download=cfg.allow_download)

@@ -52,6 +52,7 @@ class EncoderConfig:
     out_channels: int = 32  # D_f of the feature maps (1x1 projection for pretrained backbones)
     stride: int = 4  # small_cnn only: 4 or 8
     width: int = 32  # small_cnn only: channels of the first stage
+    rgb_skip: bool = False  # small_cnn only: concatenate the pooled image to the features (colour path)
     resnet_stage: int = 3  # resnet only: truncate after layer1..layer4 (stride 4/8/16/32)
     weights: str | None = None  # None: from scratch; a local file; "cache": the torch hub cache
     allow_download: bool = False
@@ -101,7 +102,7 @@ def _cpu_small() -> ModelConfig:
                         z_lo=-3.0, z_mid=9.0, z_hi=25.0),
         feat_dim=32,
         image_hw=(64, 96),
-        encoder=EncoderConfig(backbone="small_cnn", out_channels=32, stride=4, width=32),
+        encoder=EncoderConfig(backbone="small_cnn", out_channels=32, stride=4, width=32, rgb_skip=True),
         lifting=LiftingConfig(variant="pillar", dim=32, heads=4, pillar_points=4, pillar_offsets=2, grid_offsets=4,
                               sets=2, ffn_dim=64, pe_freqs=6, query_chunk=4096),
         render=RenderConfig(checkpoint=False),  # recomputation costs ~30% of a CPU step; memory is small here
