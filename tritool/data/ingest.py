@@ -114,6 +114,39 @@ def _ingest_unit_worker(args):
     return ingest_unit(*args)
 
 
+def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_args: Callable, workers: int,
+              progress: Callable[[str, int, int], None] | None = None) -> dict[str, dict]:
+    """Resumable work over units, shared by ingest and token export: `finished(u)` returns the unit's
+    part record when it is already done (skipped), else `worker(worker_args(u))` produces it, in this
+    process or in a pool of `workers` processes (worker must be a module-level function)."""
+    records: dict[str, dict] = {}
+    todo = []
+    for u in units:
+        rec = finished(u)
+        if rec is not None:
+            records[u.id] = rec
+        else:
+            todo.append(u)
+    done = len(records)
+    if progress:
+        progress("skip", done, len(units))
+    if workers <= 1 or len(todo) <= 1:
+        for u in todo:
+            records[u.id] = worker(worker_args(u))
+            done += 1
+            if progress:
+                progress(u.id, done, len(units))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futs = {pool.submit(worker, worker_args(u)): u for u in todo}
+            for fut in as_completed(futs):
+                records[futs[fut].id] = fut.result()
+                done += 1
+                if progress:
+                    progress(futs[fut].id, done, len(units))
+    return records
+
+
 def ingest(
     source: Source,
     out_dir: Path,
@@ -132,38 +165,12 @@ def ingest(
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_tmp(out_dir)
     created_manifest_dir = not (out_dir / MANIFEST).exists()
-    records: dict[str, dict] = {}
-    todo = []
-    for u in mine:
-        rec = read_part(out_dir, u.id)
-        if rec is not None:
-            records[u.id] = rec
-        else:
-            todo.append(u)
-    done = len(records)
-    if progress:
-        progress("skip", done, len(mine))
     try:
-        if opts.workers <= 1 or len(todo) <= 1:
-            for u in todo:
-                records[u.id] = ingest_unit(source, u, out_dir, opts.skip_bad, opts.max_shard_bytes)
-                done += 1
-                if progress:
-                    progress(u.id, done, len(mine))
-        else:
-            with ProcessPoolExecutor(max_workers=opts.workers) as pool:
-                futs = {
-                    pool.submit(_ingest_unit_worker, (source, u, out_dir, opts.skip_bad, opts.max_shard_bytes)): u
-                    for u in todo
-                }
-                for fut in as_completed(futs):
-                    records[futs[fut].id] = fut.result()
-                    done += 1
-                    if progress:
-                        progress(futs[fut].id, done, len(mine))
+        records = run_units(mine, lambda u: read_part(out_dir, u.id), _ingest_unit_worker,
+                            lambda u: (source, u, out_dir, opts.skip_bad, opts.max_shard_bytes), opts.workers, progress)
     except BaseException:
         # Finished units keep their part records (a rerun resumes); nothing else is left behind.
-        if created_manifest_dir and not records:
+        if created_manifest_dir:
             _remove_if_empty(out_dir)
         raise
     parts = [records[u.id] for u in mine]

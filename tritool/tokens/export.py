@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import shlex
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -143,7 +142,7 @@ def _export_worker(args):
 
 def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
                   progress: Callable[[str, int, int], None] | None = None) -> dict:
-    from tritool.data.ingest import select_part
+    from tritool.data.ingest import run_units, select_part
     from tritool.data.sources.base import Unit
     from tritool.engine.train import load_model
 
@@ -175,34 +174,11 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
     created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_tmp(out_dir)
-    records = {}
-    todo = []
-    for u in units:
-        rec = read_part(out_dir, f"tokens-{u.id}")
-        if rec is not None:
-            records[u.id] = rec
-        else:
-            todo.append(u)
-    done = len(records)
-    if progress:
-        progress("skip", done, len(units))
     try:
-        if opts.workers <= 1 or len(todo) <= 1:
-            for u in todo:
-                records[u.id] = export_scene(run_dir, data, u.id, out_dir, opts, steps)
-                done += 1
-                if progress:
-                    progress(u.id, done, len(units))
-        else:
-            with ProcessPoolExecutor(max_workers=opts.workers) as pool:
-                futs = {pool.submit(_export_worker, (run_dir, data, u.id, out_dir, opts, steps)): u for u in todo}
-                for f in as_completed(futs):
-                    records[futs[f].id] = f.result()
-                    done += 1
-                    if progress:
-                        progress(futs[f].id, done, len(units))
+        records = run_units(units, lambda u: read_part(out_dir, f"tokens-{u.id}"), _export_worker,
+                            lambda u: (run_dir, data, u.id, out_dir, opts, steps), opts.workers, progress)
     except BaseException:
-        if created and not records:
+        if created and not any(out_dir.glob("parts/*.json")):
             import shutil
 
             shutil.rmtree(out_dir, ignore_errors=True)
