@@ -97,3 +97,25 @@ def test_identical_images_psnr_inf_is_reported():
 
     img = np.zeros((4, 4, 3))
     assert math.isinf(psnr(img, img)) and math.isinf(mean_std([psnr(img, img), 20.0])[0])
+
+
+def test_masks_exclude_pixels_per_camera(trained, tmp_path):
+    import cv2
+
+    shards, run = trained
+    base = ["eval-recon", str(run), "--data", str(shards), "--cams", "all"]
+    assert runner.invoke(app, base + ["--out", str(tmp_path / "nomask")]).exit_code == 0
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    hood = np.zeros((16, 24), np.uint8)
+    hood[10:] = 255  # bottom rows of CAM_FRONT are the "hood": excluded
+    cv2.imwrite(str(masks / "CAM_FRONT.png"), hood)
+    res = runner.invoke(app, base + ["--masks", str(masks), "--out", str(tmp_path / "mask")])
+    assert res.exit_code == 0, res.output
+    a = json.loads((tmp_path / "nomask" / "metrics.json").read_text())["per_image"]
+    b = json.loads((tmp_path / "mask" / "metrics.json").read_text())["per_image"]
+    for ra, rb in zip(a, b):
+        if ra["camera"] == "CAM_BACK":
+            assert ra["psnr"] == rb["psnr"] and ra["ssim"] == rb["ssim"]
+        elif ra["method"] == "triplane":
+            assert ra["psnr"] != rb["psnr"]
