@@ -24,10 +24,11 @@ import math
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from tritool.bench.harness import run_case_subprocess
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_REFERENCE = {
@@ -146,6 +147,7 @@ def run_case(case: dict) -> dict:
     return out
 
 
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path)
@@ -179,20 +181,11 @@ def main(argv=None) -> int:
         for variant in variants:
             case = dict(preset=preset, variant=variant, cameras=args.cameras, hw=args.hw, repeats=repeats,
                         threads=args.threads, device=args.device, overrides=args.override)
-            t = time.perf_counter()
-            try:
-                proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(case)], env=env,
-                                      capture_output=True, text=True, timeout=args.timeout)
-            except subprocess.TimeoutExpired:
-                failures.append(dict(case, error=f"timed out after {args.timeout:.0f} s"))
-                print(f"{preset:9s} {variant:6s} timed out", file=sys.stderr)
+            r, error = run_case_subprocess(__file__, case, env, args.timeout)
+            if error:
+                failures.append(dict(case, error=error))
+                print(f"{preset:9s} {variant:6s}", "failed:", error, file=sys.stderr)
                 continue
-            if proc.returncode != 0:
-                failures.append(dict(case, error=proc.stderr.strip().splitlines()[-1:] or ["?"]))
-                print(f"{preset:9s} {variant:6s} failed: {proc.stderr.strip()[-2000:]}", file=sys.stderr)
-                continue
-            r = json.loads(proc.stdout.strip().splitlines()[-1])
-            r["wall_s"] = time.perf_counter() - t
             results.append(r)
             mem = f"peak {r['peak_rss_mb']:.0f} MB (after build {r['rss_after_build_mb']:.0f})"
             if "peak_cuda_mb" in r:

@@ -23,10 +23,11 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from tritool.bench.harness import run_case_subprocess
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -143,6 +144,7 @@ def run_case(case: dict) -> dict:
     return res
 
 
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path)
@@ -181,20 +183,11 @@ def main(argv=None) -> int:
         for sampler in samplers:
             case = dict(size=size, sampler=sampler, repeats=repeats, threads=args.threads, device=args.device,
                         render=render)
-            t = time.perf_counter()
-            try:
-                proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(case)], env=env,
-                                      capture_output=True, text=True, timeout=args.timeout)
-            except subprocess.TimeoutExpired:
-                failures.append(dict(case, error=f"timed out after {args.timeout:.0f} s"))
-                print(f"{size:9s} {sampler:11s} timed out", file=sys.stderr)
+            r, error = run_case_subprocess(__file__, case, env, args.timeout)
+            if error:
+                failures.append(dict(case, error=error))
+                print(f"{size:9s} {sampler:11s}", "failed:", error, file=sys.stderr)
                 continue
-            if proc.returncode != 0:
-                failures.append(dict(case, error=(proc.stderr.strip().splitlines() or ["?"])[-1]))
-                print(f"{size:9s} {sampler:11s} failed: {proc.stderr.strip()[-2000:]}", file=sys.stderr)
-                continue
-            r = json.loads(proc.stdout.strip().splitlines()[-1])
-            r["wall_s"] = time.perf_counter() - t
             results.append(r)
             print(f"{size:9s} {sampler:11s} {r['rays']} rays x {r['samples_per_ray']}  step {r['step_s']:.2f} s "
                   f"(fwd {r['forward_s']:.2f}, bwd {r['backward_s']:.2f}, cpu {r['cpu_s']:.2f})  "

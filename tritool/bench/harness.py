@@ -39,3 +39,25 @@ def machine() -> dict:
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
     return info
+
+
+def run_case_subprocess(script: str, case: dict, env: dict, timeout: float) -> tuple[dict | None, str | None]:
+    """Run `python script --worker JSON(case)` in a fresh process (clean peak-memory numbers).
+
+    The worker prints its result as JSON on its last stdout line. Returns (result with wall_s, None) or
+    (None, a one-line reason)."""
+    import json
+    import subprocess
+    import sys
+
+    t = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, script, "--worker", json.dumps(case)], env=env,
+                              capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None, f"timed out after {timeout:.0f} s"
+    if proc.returncode != 0:
+        return None, (proc.stderr.strip().splitlines() or ["?"])[-1]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    result["wall_s"] = time.perf_counter() - t
+    return result, None
