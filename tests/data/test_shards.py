@@ -123,3 +123,10 @@ def test_inspect_validate_reports_failing_rows(tmp_path):
 def test_inspect_missing_manifest(tmp_path):
     r = CliRunner().invoke(app, ["inspect", str(tmp_path)])
     assert r.exit_code == 2 and "no manifest.json" in r.output
+
+
+def test_facing_bins():
+    from tritool.data.shards import facing
+
+    assert [facing(np.array([np.cos(np.radians(a)), np.sin(np.radians(a)), 0])) for a in (0, 55, 79, 89.2, -90.1, 101, 180)] \
+        == ["front", "front", "front", "side", "side", "rear", "rear"]

@@ -248,6 +248,13 @@ def rig_order_key(cam: dict) -> tuple:
     return (round(az), -round(hfov), cam.get("source_order", 0))
 
 
+def facing(optical_axis_ego) -> str:
+    """front / side / rear from the azimuth of the optical axis: side within 10 degrees of +-90 (Waymo's
+    SIDE_LEFT/RIGHT look at 89-90 degrees and must not flip between front and rear on calibration noise)."""
+    az = abs(math.degrees(math.atan2(optical_axis_ego[1], optical_axis_ego[0])))
+    return "front" if az < 80 else "rear" if az > 100 else "side"
+
+
 def rig_summary(frame: Frame) -> list[dict]:
     """Per-camera calibration summary of one frame, in the rig's stable order."""
     out = []
@@ -261,7 +268,7 @@ def rig_summary(frame: Frame) -> list[dict]:
                 "K": np.asarray(c.K).reshape(-1).tolist(),
                 "T_ego_cam": np.asarray(c.T_ego_cam).reshape(-1).tolist(),
                 "distortion_model": c.distortion_model,
-                "facing": "front" if axis[0] > 0 else "rear",
+                "facing": facing(axis),
                 "source_order": i,
             }
         )
