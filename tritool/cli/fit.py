@@ -20,7 +20,7 @@ def fit_cmd(
     fsq_levels: Optional[str] = typer.Option(None, help="FSQ levels for discrete tokens, e.g. 8,5,5,5."),
     val_scenes: Optional[str] = typer.Option(None, help="Held-out scenes (default: the manifest's val split)."),
     lambda_depth: Optional[float] = typer.Option(None, help="Weight of the depth L1 term (needs depth labels)."),
-    set_: List[str] = typer.Option([], "--set", help="Override any field: lr=..., train.rays_per_step=4096, "
+    set_: List[str] = typer.Option([], "--set", help="Override any field: train.lr=1e-3, train.rays_per_step=4096, "
                                                       "lifting.variant=grid, encoder.backbone=resnet18."),
     device: Optional[str] = typer.Option(None, help="cpu | cuda | cuda:1 (default: cuda when available)."),
 ):
@@ -45,7 +45,7 @@ def fit_cmd(
             overrides.append(f"train.lambda_depth={lambda_depth}")
         if resume and overrides:
             console.print("[yellow]--resume continues the saved configuration; options other than --out are ignored[/]")
-        cfg = override_fit(cfg, [o if not o.startswith("lr=") else "train." + o for o in overrides])
+        cfg = override_fit(cfg, overrides)
         from tritool.cli.common import progress
 
         with progress() as bar:

@@ -246,24 +246,13 @@ def _parse_value(raw: str):
 
 def parameter_counts(model_or_cfg) -> dict[str, int]:
     """Parameter counts per part of a TriplaneAutoencoder (or of the one a ModelConfig builds):
-    encoder, lifting, renderer (decoder + background), fsq, total. A part the model lacks counts 0;
-    the renderer counts None when tritool.model.render cannot be imported (cfg input only)."""
+    encoder, lifting, renderer (decoder + background), fsq, total. A part the model lacks counts 0."""
     from tritool.model.autoencoder import TriplaneAutoencoder
 
-    renderer_missing = False
-    if isinstance(model_or_cfg, ModelConfig):
-        try:
-            model = TriplaneAutoencoder(model_or_cfg)
-        except ImportError:
-            model = TriplaneAutoencoder(model_or_cfg, with_renderer=False)
-            renderer_missing = True
-    else:
-        model = model_or_cfg
-    counts: dict[str, int | None] = {}
+    model = TriplaneAutoencoder(model_or_cfg) if isinstance(model_or_cfg, ModelConfig) else model_or_cfg
+    counts: dict[str, int] = {}
     for part in ("encoder", "lifting", "renderer", "fsq"):
         m = getattr(model, part, None)
         counts[part] = 0 if m is None else sum(p.numel() for p in m.parameters())
-    if renderer_missing:
-        counts["renderer"] = None
     counts["total"] = sum(p.numel() for p in model.parameters())
     return counts
