@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import json
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -85,12 +86,15 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--copies", type=int, default=8)
     ap.add_argument("--out", type=Path)
-    ap.add_argument("--quick", action="store_true", help="CI-sized: 1 copy")
+    ap.add_argument("--quick", action="store_true", help="CI-sized: 1 copy, 1 repeat")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--real", type=Path, default=None,
                     help="replicate a real nuScenes layout instead (e.g. ../shared/data/nuscenes-one-sample: "
                          "1600x900 JPEGs of ~150 kB, where per-file overhead matters less)")
     a = ap.parse_args(argv)
     copies = 1 if a.quick else a.copies
+    if a.quick:
+        a.repeats = 1
     results = []
     with tempfile.TemporaryDirectory(dir=ROOT / "runs" if (ROOT / "runs").exists() else None) as t:
         tmp = Path(t)
@@ -98,13 +102,16 @@ def main(argv=None) -> dict:
         for fmt, src in (("nuscenes", nus), ("mcap", mc)):
             mb = sum(p.stat().st_size for p in _files(src)) / 1e6
             for workers in (1, 2):
-                cp_s = _time_cp(src, tmp / f"cp-{fmt}-{workers}")
-                in_s = _time_ingest(src, tmp / f"shards-{fmt}-{workers}", fmt, workers)
+                cps, ins = [], []
+                for rep in range(a.repeats):  # medians: single copies of a few MB are noisy
+                    cps.append(_time_cp(src, tmp / f"cp-{fmt}-{workers}-{rep}"))
+                    ins.append(_time_ingest(src, tmp / f"shards-{fmt}-{workers}-{rep}", fmt, workers))
+                    shutil.rmtree(tmp / f"cp-{fmt}-{workers}-{rep}")
+                    shutil.rmtree(tmp / f"shards-{fmt}-{workers}-{rep}")
+                cp_s, in_s = statistics.median(cps), statistics.median(ins)
                 results.append({"format": fmt, "workers": workers, "source_mb": mb,
                                 "ingest_mb_s": mb / in_s, "cp_mb_s": mb / cp_s, "ratio_to_cp": cp_s / in_s,
-                                "ingest_s": in_s, "cp_s": cp_s})
-                shutil.rmtree(tmp / f"cp-{fmt}-{workers}")
-                shutil.rmtree(tmp / f"shards-{fmt}-{workers}")
+                                "ingest_s": in_s, "cp_s": cp_s, "repeats": a.repeats})
     report = {"benchmark": "ingest", "source": str(a.real or "sample_data/nuscenes"), "baseline": "cp -r of the same source files, same disk, warm cache, same run",
               "target_ratio": 0.5, "copies": copies, "results": results}
     for r in results:

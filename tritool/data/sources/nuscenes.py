@@ -66,6 +66,7 @@ class NuScenesSource(Source):
         d["_t"] = None  # tables are re-read in each worker, not pickled
         d.pop("_pose_by_ts", None)
         d.pop("_depth_scale", None)
+        d.pop("_by_scene", None)
         return d
 
     # ---------------------------------------------------------------------------------------- tables
@@ -96,7 +97,11 @@ class NuScenesSource(Source):
         return rec["name"] if rec and rec.get("name") else scene_token
 
     def _camera_sample_data(self) -> dict[str, list[dict]]:
-        """scene name -> camera sample_data records (with channel resolved), sorted by timestamp."""
+        """scene name -> camera sample_data records (with channel resolved), sorted by timestamp.
+
+        Computed once per process: full v1.0-trainval has ~2.6 M sample_data rows and 850 scenes."""
+        if getattr(self, "_by_scene", None) is not None:
+            return self._by_scene
         t = self.t
         by_scene = defaultdict(list)
         for sd in t["sample_data"].values():
@@ -122,7 +127,8 @@ class NuScenesSource(Source):
             by_scene[self._scene_name(sample["scene_token"])].append({**sd, "_channel": channel})
         for v in by_scene.values():
             v.sort(key=lambda r: (r["timestamp"], r["_channel"]))
-        return by_scene
+        self._by_scene = dict(by_scene)
+        return self._by_scene
 
     # ------------------------------------------------------------------------------------ interface
     def units(self) -> list[Unit]:
