@@ -32,10 +32,11 @@ DEFAULT_DEPTH_SCALE = 0.01  # metres per PNG unit: 0.01 m resolution, 655.35 m r
 GENERATOR_VERSION = 1
 
 # The bundled sample set: (scene name, seed). The last scene is the held-out one (same style, unseen).
-SAMPLE_SCENES: tuple[tuple[str, int], ...] = (("synth-0000", 0), ("synth-0001", 1), ("synth-0002", 2))
+SAMPLE_SCENES: tuple[tuple[str, int], ...] = (("synth-0000", 0), ("synth-0001", 1), ("synth-0002", 2),
+                                              ("synth-0003", 3), ("synth-0004", 4))
 SAMPLE_FRAMES = 16
 SAMPLE_JPEG_QUALITY = 90
-HELD_OUT_SCENE = SAMPLE_SCENES[-1][0]
+HELD_OUT_SCENE = "synth-0002"  # the demo's held-out scene; the other four train
 # The MCAP and Waymo-v2 copies hold one training scene (the size budget is 15 MB for all of sample_data/).
 LAYOUT_COPY_SCENE = SAMPLE_SCENES[0][0]
 # Waymo camera ids for the synthetic rig: the five Waymo names where the mount matches, 6 and 7 beyond them
