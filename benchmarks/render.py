@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from tritool.bench.harness import run_case_subprocess
+from tritool.model.presets import parse_value
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -167,12 +168,7 @@ def main(argv=None) -> int:
     if args.out is None:
         ap.error("--out is required")
 
-    render = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        render[key] = {"true": True, "false": False}.get(value.lower(), None)
-        if render[key] is None:
-            render[key] = float(value) if "." in value else int(value) if value.lstrip("-").isdigit() else value
+    render = {key: parse_value(value) for key, _, value in (item.partition("=") for item in args.set)}
     sizes = args.size or (["cpu-small"] if args.quick else ["cpu-small", "paper"])
     samplers = args.sampler or ["gather", "grid_sample"]
     repeats = args.repeats if args.repeats is not None else (1 if args.quick else 3)

@@ -48,8 +48,9 @@ def parse_hw(text: str) -> tuple[int, int]:
     return h, w
 
 
-def load_view(cam, image_hw: tuple[int, int] | None, with_depth: bool = False, where: str = ""):
-    """One CameraImage -> (image (3,H,W) float32 [0,1], K (3,3) float32, depth (H,W) or None)."""
+def decode_view(cam, with_depth: bool = False, where: str = ""):
+    """One CameraImage at its stored size, undistorted to the pinhole the model assumes:
+    (RGB uint8 (H, W, 3), K (3, 3) float64, depth (H, W) float32 metres or None)."""
     img = decode_rgb(cam.image_bytes, cam.image_format, where, cam.width, cam.height)
     K = np.asarray(cam.K, dtype=np.float64)
     D = np.asarray(cam.distortion, dtype=np.float64)
@@ -57,10 +58,14 @@ def load_view(cam, image_hw: tuple[int, int] | None, with_depth: bool = False, w
         img = cv2.undistort(img, K, D)  # same K: the model assumes a pinhole
     elif cam.distortion_model == "equidistant" and np.any(D != 0):
         img = cv2.fisheye.undistortImage(img, K, D[:4], Knew=K)
+    depth = decode_depth(cam.depth_bytes, cam.depth_scale, where) if with_depth and cam.depth_bytes else None
+    return img, K, depth
+
+
+def resize_view(img: np.ndarray, K: np.ndarray, depth: np.ndarray | None, image_hw: tuple[int, int] | None):
+    """A decoded view resized to image_hw (INTER_AREA down, linear up; depth nearest) with K rescaled ->
+    (image (3, H, W) float32 [0, 1], K (3, 3) float32, depth (H, W) or None) as tensors."""
     h0, w0 = img.shape[:2]
-    depth = None
-    if with_depth and cam.depth_bytes:
-        depth = decode_depth(cam.depth_bytes, cam.depth_scale, where)
     if image_hw is not None and (h0, w0) != tuple(image_hw):
         H, W = image_hw
         interp = cv2.INTER_AREA if H < h0 else cv2.INTER_LINEAR
@@ -70,6 +75,11 @@ def load_view(cam, image_hw: tuple[int, int] | None, with_depth: bool = False, w
             depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
     image = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
     return image, torch.from_numpy(K).float(), None if depth is None else torch.from_numpy(depth)
+
+
+def load_view(cam, image_hw: tuple[int, int] | None, with_depth: bool = False, where: str = ""):
+    """decode_view + resize_view: (image (3,H,W) float32 [0,1], K (3,3) float32, depth (H,W) or None)."""
+    return resize_view(*decode_view(cam, with_depth, where), image_hw)
 
 
 class FrameDataset(torch.utils.data.Dataset):

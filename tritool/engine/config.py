@@ -5,7 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from tritool.model.presets import ModelConfig, apply_overrides, config_from_dict, config_to_dict, get_preset
+from tritool.model.presets import (ModelConfig, apply_overrides, config_from_dict, config_to_dict, get_preset,
+                                   parse_value)
 
 
 @dataclass
@@ -68,8 +69,6 @@ def fit_config_from_dict(d: dict) -> FitConfig:
 
 def override_fit(cfg: FitConfig, overrides: list[str]) -> FitConfig:
     """'train.lr=1e-3' / 'model.encoder.backbone=resnet18' / 'lifting.variant=grid' (model is the default root)."""
-    import json
-
     from tritool.errors import TritoolError
 
     model_over = []
@@ -82,10 +81,7 @@ def override_fit(cfg: FitConfig, overrides: list[str]) -> FitConfig:
             name = key[len("train."):]
             if name not in train:
                 raise TritoolError(f"unknown train setting {name!r}; have {', '.join(train)}")
-            try:
-                train[name] = json.loads(value)
-            except json.JSONDecodeError:
-                train[name] = value
+            train[name] = parse_value(value)
         else:
             model_over.append(o[len("model."):] if key.startswith("model.") else o)
     return FitConfig(model=apply_overrides(cfg.model, model_over) if model_over else cfg.model,

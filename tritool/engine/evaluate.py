@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from tritool import __version__
-from tritool.data.dataset import load_view, resolve_cameras
+from tritool.data.dataset import decode_view, load_view, resize_view, resolve_cameras
 from tritool.data.shards import ShardSet, manifest_hash, sha256_file
 from tritool.errors import TritoolError
 from tritool.metrics.image import METRIC_SETTINGS, mean_std, psnr, ssim
@@ -135,12 +135,20 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
     for ref in refs:
         frame = ds.read_frame(ref)
         by = {c.name: c for c in frame.cameras}
+        decoded: dict[str, tuple] = {}  # each camera decoded once per frame, resized per use
+
+        def view(c, hw):
+            if c not in decoded:
+                decoded[c] = decode_view(by[c], where=f"{frame.source_ref} {c}")
+            img, K, _ = decoded[c]
+            return resize_view(img, K, None, hw)
+
         for set_name, cams in cam_sets:
             missing = [c for c in cams if c not in by]
             if missing:
                 raise TritoolError(f"frame lacks camera(s) {missing}", frame.source_ref)
             t0 = time.perf_counter()
-            enc = [load_view(by[c], tuple(cfg.model.image_hw)) for c in cams]
+            enc = [view(c, tuple(cfg.model.image_hw)) for c in cams]
             images = torch.stack([e[0] for e in enc])[None].to(device)
             K_enc = torch.stack([e[1] for e in enc])[None].to(device)
             T = torch.stack([torch.from_numpy(np.asarray(by[c].T_ego_cam)).float() for c in cams])[None].to(device)
@@ -149,7 +157,7 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
             for (H, W) in resolutions:
                 gts, Ks = [], []
                 for c in cams:
-                    img, K, _ = load_view(by[c], (H, W))
+                    img, K, _ = view(c, (H, W))
                     gts.append(img)
                     Ks.append(K)
                 with torch.no_grad():

@@ -246,7 +246,7 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
                                              "tritool_version": __version__})
     sampler = StepBatchSampler(len(dataset), tc.frames_per_step, tc.seed, start, tc.steps, d)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=tc.num_workers,
-                                         collate_fn=_collate, persistent_workers=False)
+                                         persistent_workers=False)
     step = start
     last: dict = {}
     interrupted = False
@@ -335,10 +335,6 @@ def _train_scenes(data: Path, val_scenes: list[str] | None) -> list[str] | None:
     if not train:
         raise TritoolError("--val-scenes leaves no scene to train on", data)
     return train
-
-
-def _collate(items: list[dict]) -> dict:
-    return torch.utils.data.default_collate(items)
 
 
 def _raise_keyboard_interrupt(signum, frame):

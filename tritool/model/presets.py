@@ -228,11 +228,12 @@ def apply_overrides(cfg, overrides) -> typing.Any:
             node = node[part]
         if path[-1] not in node:
             raise TritoolError(f"override {item!r}: unknown key {path[-1]!r}; known: {sorted(node)}")
-        node[path[-1]] = _parse_value(raw.strip())
+        node[path[-1]] = parse_value(raw.strip())
     return config_from_dict(d, type(cfg))
 
 
-def _parse_value(raw: str):
+def parse_value(raw: str):
+    """An override's value: JSON when it parses (numbers, true/false, lists, null), "none" -> None, else the text."""
     if raw in ("none", "None"):
         return None
     try:
