@@ -6,7 +6,10 @@ Builds a larger nuScenes layout by writing the bundled synthetic scenes `--copie
 names, and as many MCAP files (Foxglove protobuf). For each layout and for 1 and 2 workers it reports MB/s
 of source image/log bytes for `tritool ingest` and for `cp -r` of the same files to the same disk (the
 physical limit: images pass through unchanged), and their ratio. Page cache is warmed before each timing
-so both read from memory. Target ratio to cp: >= 0.5.
+so both read from memory; both timings end with `sync`, so both include getting the bytes to the disk
+(ingest itself fsyncs its shards and part records before writing the manifest). Target ratio to cp: >= 0.5.
+The report carries the 1-minute load average before and after: on a shared machine, ingest (CPU: hashing,
+validation) suffers from other jobs more than cp (I/O) does.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import shutil
 import statistics
 import subprocess
@@ -24,6 +28,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+
+def _loadavg() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:  # not on every platform
+        return None
 
 
 def _warm(paths):
@@ -55,7 +66,16 @@ def _time_ingest(src: Path, out: Path, fmt: str, workers: int) -> float:
     return time.perf_counter() - t0
 
 
-def build_sources(tmp: Path, copies: int, real: Path | None = None):
+def _shifted(f, scene: str, index: int, dt_ns: int):
+    """Frame f as frame `index` of `scene`, every timestamp moved by dt_ns (replicas must not share stamps)."""
+    cams = [dataclasses.replace(c, timestamp_ns=c.timestamp_ns + dt_ns) for c in f.cameras]
+    return dataclasses.replace(f, scene=scene, frame_index=index, timestamp_ns=f.timestamp_ns + dt_ns, cameras=cams)
+
+
+def build_sources(tmp: Path, copies: int, real: Path | None = None, frames_per_scene: int = 1):
+    """copies of every scene of the source, as nuScenes and MCAP layouts. frames_per_scene > 1 groups the
+    copies of a scene into scenes (= units: one MCAP file each) of that many frames, 0.5 s apart, as real
+    logs hold tens of frames per scene; 1 keeps each copy its own scene (per-unit costs count the most)."""
     from tritool.data.shards import ShardSet
     from tritool.data.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
@@ -70,13 +90,19 @@ def build_sources(tmp: Path, copies: int, real: Path | None = None):
     frames = {}
     for k in range(copies):
         for s, fs in by_scene.items():
-            name = f"{s}-copy{k:02d}"
-            frames[name] = [dataclasses.replace(f, scene=name) for f in fs]
+            if frames_per_scene <= 1:
+                name = f"{s}-copy{k:02d}"
+                frames[name] = [dataclasses.replace(f, scene=name) for f in fs]
+                continue
+            name = f"{s}-scene{k // frames_per_scene:03d}"
+            first = len(frames.get(name, []))
+            frames.setdefault(name, []).extend(
+                _shifted(f, name, first + i, (k % frames_per_scene) * len(fs) * 500_000_000) for i, f in enumerate(fs))
     nus = tmp / "nuscenes"
     write_nuscenes(frames, nus)
     mc = tmp / "mcap"
     mc.mkdir()
-    for name, fs in list(frames.items())[: max(2, copies)]:
+    for name, fs in list(frames.items())[: max(2, copies if frames_per_scene <= 1 else len(frames))]:
         write_mcap([dataclasses.replace(f, cameras=[dataclasses.replace(c, depth_bytes=None) for c in f.cameras])
                     for f in fs], mc / f"{name}.mcap")
     return nus, mc
@@ -91,14 +117,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--real", type=Path, default=None,
                     help="replicate a real nuScenes layout instead (e.g. ../shared/data/nuscenes-one-sample: "
                          "1600x900 JPEGs of ~150 kB, where per-file overhead matters less)")
+    ap.add_argument("--frames-per-scene", type=int, default=1,
+                    help="group the copies into scenes (units) of this many frames (real scenes hold ~40)")
     a = ap.parse_args(argv)
     copies = 1 if a.quick else a.copies
     if a.quick:
         a.repeats = 1
     results = []
+    load_before = _loadavg()
     with tempfile.TemporaryDirectory(dir=ROOT / "runs" if (ROOT / "runs").exists() else None) as t:
         tmp = Path(t)
-        nus, mc = build_sources(tmp, copies, a.real)
+        nus, mc = build_sources(tmp, copies, a.real, a.frames_per_scene)
         for fmt, src in (("nuscenes", nus), ("mcap", mc)):
             mb = sum(p.stat().st_size for p in _files(src)) / 1e6
             for workers in (1, 2):
@@ -113,7 +142,8 @@ def main(argv=None) -> dict:
                                 "ingest_mb_s": mb / in_s, "cp_mb_s": mb / cp_s, "ratio_to_cp": cp_s / in_s,
                                 "ingest_s": in_s, "cp_s": cp_s, "repeats": a.repeats})
     report = {"benchmark": "ingest", "source": str(a.real or "sample_data/nuscenes"), "baseline": "cp -r of the same source files, same disk, warm cache, same run",
-              "target_ratio": 0.5, "copies": copies, "results": results}
+              "target_ratio": 0.5, "copies": copies, "frames_per_scene": a.frames_per_scene, "load_avg_1m": {"before": load_before, "after": _loadavg()},
+              "cpus": os.cpu_count(), "results": results}
     for r in results:
         print(f"{r['format']:9s} workers={r['workers']}  {r['source_mb']:.1f} MB  ingest {r['ingest_mb_s']:.1f} MB/s  "
               f"cp {r['cp_mb_s']:.1f} MB/s  ratio {r['ratio_to_cp']:.2f}")

@@ -35,8 +35,11 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
             os.fsync(f.fileno())
 
 
-def write_json_atomic(path: str | Path, obj) -> None:
-    write_bytes_atomic(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+def write_json_atomic(path: str | Path, obj, compact: bool = False) -> None:
+    """indent=2 for files people read; compact=True for big machine-written ones (json's C encoder: the
+    indenting one is pure Python, ~0.9 ms per unit of a 100-unit MCAP manifest)."""
+    text = json.dumps(obj) if compact else json.dumps(obj, indent=2, sort_keys=False)
+    write_bytes_atomic(path, (text + "\n").encode())
 
 
 def remove_stale_tmp(folder: str | Path) -> int:

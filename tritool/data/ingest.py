@@ -7,8 +7,10 @@ takes every N-th unit, so N machines share one dataset; `merge_manifests` joins 
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import sys
+import uuid
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,8 +24,10 @@ from tritool.data.shards import (
     PARTS,
     ShardWriter,
     build_manifest,
+    part_path,
     read_part,
     rig_summary,
+    sync_files,
     write_manifest,
     write_part,
 )
@@ -106,12 +110,20 @@ def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_s
         writer.abort()
         raise TritoolError(f"unit {unit.id} produced no frames", source.path)
     record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped}
-    write_part(out_dir, record)
+    # Not fsynced one unit at a time: a part record whose shards did not reach the disk fails read_part's
+    # size/sha256 check and the unit is redone; ingest() fsyncs all shards and parts before the manifest.
+    write_part(out_dir, record, durable=False)
     return record
 
 
+# Sources by ingest run, so each worker process keeps one warm copy (tables read, scene maps built) for all
+# its units instead of a fresh unpickled one per unit; with fork, workers inherit the parent's copy.
+_SOURCES: dict[str, Source] = {}
+
+
 def _ingest_unit_worker(args):
-    return ingest_unit(*args)
+    key, source, *rest = args
+    return ingest_unit(_SOURCES.setdefault(key, source), *rest)
 
 
 def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_args: Callable, workers: int,
@@ -165,18 +177,25 @@ def ingest(
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_tmp(out_dir)
     created_manifest_dir = not (out_dir / MANIFEST).exists()
+    key = f"{os.getpid()}-{id(source)}-{uuid.uuid4().hex}"
+    _SOURCES[key] = source
     try:
         records = run_units(mine, lambda u: read_part(out_dir, u.id), _ingest_unit_worker,
-                            lambda u: (source, u, out_dir, opts.skip_bad, opts.max_shard_bytes), opts.workers, progress)
+                            lambda u: (key, source, u, out_dir, opts.skip_bad, opts.max_shard_bytes), opts.workers,
+                            progress)
     except BaseException:
         # Finished units keep their part records (a rerun resumes); nothing else is left behind.
         if created_manifest_dir:
             _remove_if_empty(out_dir)
         raise
+    finally:
+        _SOURCES.pop(key, None)
     parts = [records[u.id] for u in mine]
     skipped = [s for p in parts for s in p.get("skipped", [])]
     if not any(p["shards"] for p in parts):
         raise TritoolError(f"no usable frames ({len(skipped)} skipped)", source.path)
+    # Everything the manifest names reaches the disk before the manifest does.
+    sync_files([out_dir / s["file"] for p in parts for s in p["shards"]] + [part_path(out_dir, u.id) for u in mine])
     manifest = build_manifest(
         parts,
         source={**source.describe(), "part": f"{opts.part[0]}/{opts.part[1]}"},

@@ -8,6 +8,9 @@ Layout of a shards directory:
 A unit is the piece of work an adapter can redo on its own (a scene, a log file). A rerun skips every
 unit whose part record exists and whose shards still match their sha256; shards of a unit without a
 part record are overwritten (deterministic names), so a killed ingest never leaves duplicates.
+Durability: shards and part records are fsynced together (`sync_files`) before the manifest is written
+(and the manifest itself is), not one unit at a time; a part record that outlives a crash without its
+shards fails the sha256 check and its unit is redone.
 """
 
 from __future__ import annotations
@@ -15,7 +18,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import mmap
+import os
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -24,7 +30,7 @@ import numpy as np
 import pyarrow as pa
 
 from tritool import __version__
-from tritool.atomic import atomic_path, write_json_atomic
+from tritool.atomic import atomic_path, write_bytes_atomic, write_json_atomic
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION, FRAME_SCHEMA
 from tritool.errors import TritoolError
@@ -43,11 +49,39 @@ def safe_name(unit: str) -> str:
 
 
 def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        while b := f.read(chunk):
-            h.update(b)
+        return _sha256_open_file(f, chunk)
+
+
+def _sha256_open_file(f, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    try:  # hash the page cache in place: no copy into Python buffers
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            h.update(m)
+        return h.hexdigest()
+    except (ValueError, OSError):  # empty file, or one that cannot be mapped: read it
+        pass
+    f.seek(0)
+    while b := f.read(chunk):
+        h.update(b)
     return h.hexdigest()
+
+
+_START_WRITEBACK = hasattr(os, "posix_fadvise") and sys.platform.startswith("linux")
+
+
+def _finished_shard_digest(path: Path) -> str:
+    """sha256 of a shard just written (still in the page cache, hashed once, in place); then, on Linux,
+    start writing it to disk without waiting, so the disk works while the next shards are made (ingest
+    fsyncs everything before the manifest, which then only waits for the last ones)."""
+    with open(path, "rb") as f:
+        digest = _sha256_open_file(f)
+        if _START_WRITEBACK:
+            try:  # POSIX_FADV_DONTNEED on dirty pages starts their writeback (clean ones leave the cache)
+                os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+            except OSError:
+                pass
+    return digest
 
 
 def _mat(a, n: int) -> list[float]:
@@ -163,7 +197,7 @@ class ShardWriter:
         self._writer.close()
         self._sink.close()
         size = self._tmp.stat().st_size
-        digest = sha256_file(self._tmp)
+        digest = _finished_shard_digest(self._tmp)
         self._ctx.__exit__(None, None, None)  # rename into place
         self.shards.append(
             {"file": self._path.name, "rows": self._rows, "bytes": size, "sha256": digest, "scenes": self._scenes}
@@ -213,8 +247,40 @@ def read_part(out_dir: Path, unit: str, verify: bool = True) -> dict | None:
     return rec
 
 
-def write_part(out_dir: Path, record: dict) -> None:
-    write_json_atomic(part_path(out_dir, record["unit"]), record)
+def write_part(out_dir: Path, record: dict, durable: bool = True) -> None:
+    """Atomically (temp name + rename). durable=False leaves out the fsync: ingest fsyncs every unit's
+    shards and part records together before the manifest (`sync_files`), instead of one unit at a time."""
+    # compact JSON: json's C encoder (indent=2 goes through the pure-Python one, ~3x slower per record)
+    path, data = part_path(out_dir, record["unit"]), (json.dumps(record) + "\n").encode()
+    if durable:
+        write_bytes_atomic(path, data)
+        return
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def sync_files(paths: list[Path]) -> None:
+    """fsync files (and then their folders, for the renames) in a few threads, so the disk flushes them
+    in one go rather than one file at a time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    paths = [Path(p) for p in paths]
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        list(pool.map(_fsync_path, paths))
+    for d in sorted({p.parent for p in paths}):
+        try:
+            _fsync_path(d)
+        except OSError:  # folders cannot be fsynced everywhere (e.g. Windows); the files are
+            pass
 
 
 # ------------------------------------------------------------------------------------------- manifest
@@ -331,7 +397,7 @@ def build_manifest(
 
 def write_manifest(out_dir: Path, manifest: dict) -> Path:
     p = Path(out_dir) / MANIFEST
-    write_json_atomic(p, manifest)
+    write_json_atomic(p, manifest, compact=True)  # one line: `python -m json.tool manifest.json` shows it
     return p
 
 

@@ -27,10 +27,38 @@ def _pose_problem(T, what: str) -> str | None:
     return None
 
 
+def _poses_fine(poses: list) -> list[bool]:
+    """For each pose, True when it certainly passes `_pose_problem` (checked on all of them at once);
+    False means "ask `_pose_problem`", which words the problem (or finds none, close to the limit)."""
+    mats = []
+    for T in poses:
+        T = np.asarray(T, dtype=np.float64)
+        mats.append(T if T.shape == (4, 4) else np.full((4, 4), np.nan))
+    if not mats:
+        return []
+    A = np.stack(mats)
+    R = A[:, :3, :3]
+    gram = np.abs(np.einsum("nki,nkj->nij", R, R) - _I3).reshape(len(mats), -1).max(axis=1)
+    det = np.einsum("ni,ni->n", R[:, 0], np.cross(R[:, 1], R[:, 2]))
+    # rotation_error < 1e-4 with a wide margin for rounding; the last-row test is the same as below.
+    ok = (np.isfinite(A).reshape(len(mats), -1).all(axis=1) & (gram < 5e-5) & (np.abs(det - 1.0) < 5e-5)
+          & (np.abs(A[:, 3] - _LAST_ROW).max(axis=1) <= 1e-8))
+    return ok.tolist()
+
+
+_I3 = np.eye(3)
+
+
 def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
     """Every problem found in one frame, as short sentences naming the camera."""
     out = []
-    if p := _pose_problem(frame.T_world_ego, "T_world_ego"):
+    poses = [frame.T_world_ego]
+    for c in frame.cameras:
+        poses.append(c.T_ego_cam)
+        if c.T_world_ego is not None:
+            poses.append(c.T_world_ego)
+    fine = iter(_poses_fine(poses))
+    if not next(fine) and (p := _pose_problem(frame.T_world_ego, "T_world_ego")):
         out.append(p)
     if not frame.cameras:
         out.append("frame has no cameras")
@@ -39,9 +67,10 @@ def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
         out.append(f"duplicate camera names {names}")
     for c in frame.cameras:
         where = f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "")
-        if p := _pose_problem(c.T_ego_cam, f"{where} T_ego_cam"):
+        if not next(fine) and (p := _pose_problem(c.T_ego_cam, f"{where} T_ego_cam")):
             out.append(p)
-        if c.T_world_ego is not None and (p := _pose_problem(c.T_world_ego, f"{where} T_world_ego")):
+        if c.T_world_ego is not None and not next(fine) and (
+                p := _pose_problem(c.T_world_ego, f"{where} T_world_ego")):
             out.append(p)
         K = np.asarray(c.K, dtype=np.float64)
         if K.shape != (3, 3) or not np.isfinite(K).all():

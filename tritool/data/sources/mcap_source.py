@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import functools
 import io
 import json
 from collections import Counter
@@ -386,6 +387,11 @@ def _is_depth_topic(topic: str) -> bool:
 
 def camera_names_for(topics: list[str]) -> dict[str, str]:
     """Image topic -> camera name: the topic without trailing image*/compressed parts, made unique."""
+    return dict(_camera_names_for(tuple(topics)))
+
+
+@functools.lru_cache(maxsize=256)  # every file of a recording has the same topics
+def _camera_names_for(topics: tuple[str, ...]) -> dict[str, str]:
     names = {t: (_image_namespace(t) or [t])[-1] for t in topics}
     counts = Counter(names.values())
     for t in topics:
@@ -400,6 +406,11 @@ def camera_names_for(topics: list[str]) -> dict[str, str]:
 
 def pair_calibrations(image_topics: list[str], calib_topics: list[str]) -> dict[str, str]:
     """Image topic -> calibration topic by the longest shared topic prefix (unique best only)."""
+    return dict(_pair_calibrations(tuple(image_topics), tuple(calib_topics)))
+
+
+@functools.lru_cache(maxsize=256)
+def _pair_calibrations(image_topics: tuple[str, ...], calib_topics: tuple[str, ...]) -> dict[str, str]:
     out = {}
     for it in image_topics:
         ns = _image_namespace(it)
@@ -473,6 +484,15 @@ class McapSource(Source):
         return sorted(p for p in self.path.rglob("*.mcap") if p.is_file())
 
     def units(self) -> list[Unit]:
+        # Import the readers and decoders here, in the process that lists the units: --workers processes
+        # forked from it then start with them loaded instead of importing them each.
+        try:
+            import mcap.reader  # noqa: F401
+            import mcap_protobuf.decoder  # noqa: F401
+            import mcap_ros2.decoder  # noqa: F401
+        except ImportError:  # reported where a file needs them
+            pass
+
         files = self._files()
         if self.scene and len(files) > 1:
             raise TritoolError(f"scene={self.scene!r} names one scene but the folder has {len(files)} MCAP files",
@@ -524,6 +544,8 @@ class McapSource(Source):
 
 
 # ------------------------------------------------------------------------------------ per-unit pass
+
+_DECODERS: dict[tuple, Any] = {}  # (message encoding, schema name, schema encoding, schema data) -> decoder
 
 
 @dataclass
@@ -687,6 +709,20 @@ class _UnitReader:
 
     # ------------------------------------------------------------------------------- channels
     def _decoder_for(self, channel, schema):
+        # Decoders are pure functions of the schema, so one built for an earlier file (same message
+        # encoding, schema name, encoding and text) is reused: building one (protobuf descriptor pools,
+        # generated classes; ROS 2 msg parsing) costs more than reading a short log's messages.
+        key = (channel.message_encoding, schema.name, schema.encoding, bytes(schema.data)) if schema else None
+        if key is not None and key in _DECODERS:
+            return _DECODERS[key]
+        dec = self._new_decoder(channel, schema)
+        if key is not None:
+            if len(_DECODERS) >= 256:
+                _DECODERS.clear()
+            _DECODERS[key] = dec
+        return dec
+
+    def _new_decoder(self, channel, schema):
         if self._factories is None:
             from mcap_protobuf.decoder import DecoderFactory as PbFactory
             from mcap_ros2.decoder import DecoderFactory as Ros2Factory
@@ -882,7 +918,7 @@ class _UnitReader:
 
     def _auto_world(self) -> str | None:
         for w in WORLD_CANDIDATES:
-            if w in self.tf.frames() and self.tf.connected(w, self.src.vehicle_frame):
+            if self.tf.has_frame(w) and self.tf.connected(w, self.src.vehicle_frame):
                 return w
         return None
 

@@ -67,6 +67,8 @@ class NuScenesSource(Source):
         d.pop("_pose_by_ts", None)
         d.pop("_depth_scale", None)
         d.pop("_by_scene", None)
+        d.pop("_calib", None)
+        d.pop("_has_depth", None)
         return d
 
     # ---------------------------------------------------------------------------------------- tables
@@ -194,23 +196,35 @@ class NuScenesSource(Source):
             return BadRecord(where, f"ego_pose token {token} not found in ego_pose.json")
         return _pose(rec, where)
 
+    def _calibration(self, cs: dict) -> tuple[np.ndarray, np.ndarray | BadRecord]:
+        """K and T_ego_cam of a calibrated_sensor record, computed once per token (copies returned)."""
+        if getattr(self, "_calib", None) is None:
+            self._calib = {}
+        hit = self._calib.get(cs["token"])
+        if hit is None:
+            K = np.asarray(cs.get("camera_intrinsic") or [], dtype=np.float64)
+            T = _pose(cs, f"{self.version_dir / 'calibrated_sensor.json'} token {cs['token']}")
+            hit = self._calib[cs["token"]] = (K, T)
+        K, T = hit
+        return K.copy(), (T if isinstance(T, BadRecord) else T.copy())
+
     def _frame(self, scene: str, index: int, ts_us: int, sample_token: str, members: list[dict]):
         t = self.t
         tables = self.version_dir
+        sample_data_json = str(tables / "sample_data.json")
         cams = []
         for sd in members:
-            where = f"{tables / 'sample_data.json'} token {sd['token']}"
+            where = f"{sample_data_json} token {sd['token']}"
             cs = t["calibrated_sensor"].get(sd.get("calibrated_sensor_token"))
             if cs is None:
                 yield BadRecord(where, f"calibrated_sensor token {sd.get('calibrated_sensor_token')} not found "
                                        f"in calibrated_sensor.json ({sd['_channel']})")
                 return
-            K = np.asarray(cs.get("camera_intrinsic") or [], dtype=np.float64)
+            K, T_ego_cam = self._calibration(cs)
             if K.shape != (3, 3):
                 yield BadRecord(f"{tables / 'calibrated_sensor.json'} token {cs['token']}",
                                 f"camera_intrinsic is not 3x3 ({sd['_channel']})")
                 return
-            T_ego_cam = _pose(cs, f"{tables / 'calibrated_sensor.json'} token {cs['token']}")
             T_world_ego = self._ego_pose(sd.get("ego_pose_token"), where)
             for v in (T_ego_cam, T_world_ego):
                 if isinstance(v, BadRecord):
@@ -258,9 +272,11 @@ class NuScenesSource(Source):
     def _depth_for(self, filename: str) -> tuple[bytes | None, float]:
         """Optional depth labels beside the images (tritool's synthetic layouts): depth/<CAM>/<stem>.png
         with depth/depth_info.json giving metres per unit. Real nuScenes has none."""
-        info = self.path / "depth" / "depth_info.json"
-        if not info.exists():
+        if getattr(self, "_has_depth", None) is None:  # looked up once, not for every image
+            self._has_depth = (self.path / "depth" / "depth_info.json").exists()
+        if not self._has_depth:
             return None, 0.0
+        info = self.path / "depth" / "depth_info.json"
         if getattr(self, "_depth_scale", None) is None:
             self._depth_scale = float(json.loads(info.read_text())["depth_scale_m_per_unit"])
         rel = Path(filename)

@@ -47,6 +47,7 @@ class TfTree:
         self._edges: dict[str, _Edge] = {}
         self.version = 0  # bumped whenever the tree's shape changes (new edge, new parent)
         self.reparented = 0
+        self._frames_cache: tuple[int, set[str]] | None = None
 
     # ------------------------------------------------------------------------------------ building
     def add(self, parent: str, child: str, T_parent_child: np.ndarray, stamp_ns: int = 0, static: bool = False):
@@ -98,7 +99,16 @@ class TfTree:
 
     # ------------------------------------------------------------------------------------- queries
     def frames(self) -> set[str]:
-        return set(self._edges) | {e.parent for e in self._edges.values()}
+        return set(self._frames())
+
+    def _frames(self) -> set[str]:
+        """Every frame id (cached until the tree's shape changes; callers must not modify it)."""
+        if self._frames_cache is None or self._frames_cache[0] != self.version:
+            self._frames_cache = (self.version, set(self._edges) | {e.parent for e in self._edges.values()})
+        return self._frames_cache[1]
+
+    def has_frame(self, frame: str) -> bool:
+        return frame in self._frames()
 
     def parent(self, frame: str) -> str | None:
         e = self._edges.get(frame)
@@ -160,7 +170,7 @@ class TfTree:
         """T_target_source at time t_ns (maps source-frame points into the target frame)."""
         if target == source:
             return np.eye(4)
-        known = self.frames()
+        known = self._frames()
         for f in (target, source):
             if f not in known:
                 raise TfLookupError(f"frame {f!r} is not in the TF tree (frames: {sorted(self.frames())})")
