@@ -37,15 +37,15 @@ def test_export_continuous_and_trajectory_matches_generator(synth, tmp_path):
     out = tmp_path / "tok"
     res = runner.invoke(app, ["export-tokens", str(run), "--data", str(shards), "--out", str(out), "--patch", "4,4,2",
                               "--halfplane", "--split", "train", "--cams", "2", "--dtype", "float32",
-                              "--past-s", "0.3", "--future-s", "1.0"])
+                              "--past-s", "0.3", "--future-s", "0.4"])
     assert res.exit_code == 0, res.output
     m = json.loads((out / "tokens_manifest.json").read_text())
     layout = TokenLayout((8, 8, 4), (4, 4, 2), True, 8)
     assert m["layout"]["counts"] == {"xy": 2, "xz": 2, "yz": 4} == layout.counts()
     assert m["layout"]["tokens"] == [list(t) for t in layout.table()]
-    assert m["trajectory"]["past_steps"] == 3 and m["trajectory"]["future_steps"] == 10
+    assert m["trajectory"]["past_steps"] == 3 and m["trajectory"]["future_steps"] == 4
     table = pa.ipc.open_file(str(out / m["shards"][0]["file"])).read_all()  # plain pyarrow
-    assert table.num_rows == 16 and table.column("scene")[0].as_py() == "synth-0000"
+    assert table.num_rows == 8 and table.column("scene")[0].as_py() == "synth-0000"
     assert len(table.column("tokens_xy")[0].as_py()) == 2 * 8 * 4 * 4
 
     # trajectory of frame 5 against the analytic ego motion of the generator (seed 0)
@@ -56,17 +56,17 @@ def test_export_continuous_and_trajectory_matches_generator(synth, tmp_path):
     xy = np.asarray(row["traj_xy"]).reshape(-1, 2)
     for k, valid in enumerate(row["traj_valid"]):
         j = 5 - 3 + k
-        assert valid == (0 <= j < 16)
+        assert valid == (0 <= j < 8)
         if valid:
             T = invert_T(now) @ traj.T_world_ego_at_ns(ts[j])
             np.testing.assert_allclose(xy[k], T[:2, 3], atol=1e-6)
             assert row["traj_yaw"][k] == pytest.approx(yaw_of(T), abs=1e-6)
-    assert row["traj_valid"] == [True] * 14  # frames 2..15 all exist
+    assert row["traj_valid"] == [True] * 6 + [False] * 2  # frames 2..7 exist, 8 and 9 do not
 
     # downstream loader + reference tokenizer
     ds = TokenDataset(out)
     tokens, positions, tr = ds[5]
-    assert tokens["xy"].shape == (2, 128) and positions.shape == (8, 3) and tr["xy"].shape == (14, 2)
+    assert tokens["xy"].shape == (2, 128) and positions.shape == (8, 3) and tr["xy"].shape == (8, 2)
     tok = TriplaneTokenizer(layout, d_ar=16)
     batch = {p: v[None] for p, v in tokens.items()}
     assert tok(batch).shape == (1, 8, 16)

@@ -6,7 +6,7 @@ import pytest
 from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
-from tritool.data.synthetic.generate import LAYOUT_COPY_SCENE, WAYMO_IDS
+from tritool.data.synthetic.generate import LAYOUT_COPY_SCENE, SAMPLE_FRAMES, WAYMO_IDS
 from tritool.data.sources.waymo_v1 import CAMERA_NAMES as WAYMO_NAMES
 
 WAYMO_TO_RIG = {WAYMO_NAMES.get(i, f"CAMERA_{i}"): name for name, i in WAYMO_IDS.items()}
@@ -33,7 +33,7 @@ def _by_rig_name(frame, fmt):
 @pytest.mark.parametrize("other", ["mcap", "waymo-v2"])
 def test_same_calibrations_poses_and_images(layouts, other):
     ref, got = layouts["nuscenes"], layouts[other]
-    assert len(ref) == len(got) == 16
+    assert len(ref) == len(got) == SAMPLE_FRAMES == 8
     for fa, fb in zip(ref, got):
         ca, cb = _by_rig_name(fa, "nuscenes"), _by_rig_name(fb, other)
         assert sorted(ca) == sorted(cb)

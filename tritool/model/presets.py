@@ -105,7 +105,10 @@ def _cpu_small() -> ModelConfig:
         encoder=EncoderConfig(backbone="small_cnn", out_channels=32, stride=4, width=32, rgb_skip=True),
         lifting=LiftingConfig(variant="pillar", dim=32, heads=4, pillar_points=4, pillar_offsets=2, grid_offsets=4,
                               sets=2, ffn_dim=64, pe_freqs=6, query_chunk=4096),
-        render=RenderConfig(checkpoint=False),  # recomputation costs ~30% of a CPU step; memory is small here
+        # 16 samples per ray (uniform in grid space over 32 + 16 cells): with 1.5x the rays per step it trains
+        # as well per step as 32 samples and each step is 15% cheaper (engine/config.py). No recomputation:
+        # it costs ~30% of a CPU step and memory is small here.
+        render=RenderConfig(n_samples=16, checkpoint=False),
     )
 
 

@@ -52,7 +52,9 @@ class TriplaneDecoder(nn.Module):
             self.out.bias[3] = inverse_density_activation(init_density, density_activation)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        raw = self.out(self.hidden(features))
+        # Linear layers on a 2-D (points, D) view: on CPU a (1, M, D) input makes autograd copy every
+        # activation in backward (measured 1.7x slower for a 32k-point chunk).
+        raw = self.out(self.hidden(features.reshape(-1, features.shape[-1]))).view(*features.shape[:-1], 4)
         rgb = torch.sigmoid(raw[..., :3])
         pre = raw[..., 3]
         sigma = F.softplus(pre) if self.density_activation == "softplus" else trunc_exp(pre)
