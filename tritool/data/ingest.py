@@ -10,7 +10,6 @@ import json
 import os
 import shlex
 import sys
-import uuid
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -116,21 +115,30 @@ def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_s
     return record
 
 
-# Sources by ingest run, so each worker process keeps one warm copy (tables read, scene maps built) for all
-# its units instead of a fresh unpickled one per unit; with fork, workers inherit the parent's copy.
-_SOURCES: dict[str, Source] = {}
+def _ingest_unit_worker(source: Source, args):
+    return ingest_unit(source, *args)
 
 
-def _ingest_unit_worker(args):
-    key, source, *rest = args
-    return ingest_unit(_SOURCES.setdefault(key, source), *rest)
+# What run_units' pool initializer hands each worker process once (see run_units).
+_WORKER_SHARED = None
+
+
+def _set_worker_shared(shared) -> None:
+    global _WORKER_SHARED
+    _WORKER_SHARED = shared
+
+
+def _call_with_shared(worker: Callable, args):
+    return worker(_WORKER_SHARED, args)
 
 
 def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_args: Callable, workers: int,
-              progress: Callable[[str, int, int], None] | None = None) -> dict[str, dict]:
+              progress: Callable[[str, int, int], None] | None = None, shared=None) -> dict[str, dict]:
     """Resumable work over units, shared by ingest and token export: `finished(u)` returns the unit's
-    part record when it is already done (skipped), else `worker(worker_args(u))` produces it, in this
-    process or in a pool of `workers` processes (worker must be a module-level function)."""
+    part record when it is already done (skipped), else `worker(shared, worker_args(u))` produces it, in
+    this process or in a pool of `workers` processes (worker must be a module-level function). `shared`
+    (e.g. the source, with its tables read and maps built) goes to each pool process once, through the
+    pool's initializer, and stays warm for all the units that process runs."""
     records: dict[str, dict] = {}
     todo = []
     for u in units:
@@ -144,13 +152,13 @@ def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_ar
         progress("skip", done, len(units))
     if workers <= 1 or len(todo) <= 1:
         for u in todo:
-            records[u.id] = worker(worker_args(u))
+            records[u.id] = worker(shared, worker_args(u))
             done += 1
             if progress:
                 progress(u.id, done, len(units))
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futs = {pool.submit(worker, worker_args(u)): u for u in todo}
+        with ProcessPoolExecutor(max_workers=workers, initializer=_set_worker_shared, initargs=(shared,)) as pool:
+            futs = {pool.submit(_call_with_shared, worker, worker_args(u)): u for u in todo}
             for fut in as_completed(futs):
                 records[futs[fut].id] = fut.result()
                 done += 1
@@ -177,19 +185,15 @@ def ingest(
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_tmp(out_dir)
     created_manifest_dir = not (out_dir / MANIFEST).exists()
-    key = f"{os.getpid()}-{id(source)}-{uuid.uuid4().hex}"
-    _SOURCES[key] = source
     try:
         records = run_units(mine, lambda u: read_part(out_dir, u.id), _ingest_unit_worker,
-                            lambda u: (key, source, u, out_dir, opts.skip_bad, opts.max_shard_bytes), opts.workers,
-                            progress)
+                            lambda u: (u, out_dir, opts.skip_bad, opts.max_shard_bytes), opts.workers, progress,
+                            shared=source)
     except BaseException:
         # Finished units keep their part records (a rerun resumes); nothing else is left behind.
         if created_manifest_dir:
             _remove_if_empty(out_dir)
         raise
-    finally:
-        _SOURCES.pop(key, None)
     parts = [records[u.id] for u in mine]
     skipped = [s for p in parts for s in p.get("skipped", [])]
     if not any(p["shards"] for p in parts):

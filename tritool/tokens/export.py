@@ -136,7 +136,7 @@ def export_scene(run_dir: Path, data: Path, scene: str, out_dir: Path, opts: Exp
     return record
 
 
-def _export_worker(args):
+def _export_worker(shared, args):
     return export_scene(*args)
 
 
