@@ -97,6 +97,34 @@ def test_export_resumes_and_bad_inputs(synth, tmp_path):
         (shards / (missing + ".away")).rename(shards / missing)
 
 
+def test_export_with_two_workers_matches_one(synth, tmp_path):
+    """--workers 2 runs torch in a process pool (spawned: forked after torch's OpenMP threads ran, the
+    workers hung); its shards equal the single-process ones byte for byte. A subprocess with a timeout, so a
+    hang fails instead of stalling the suite."""
+    import subprocess
+    import sys
+
+    from tritool.engine.config import get_fit_preset, override_fit
+    from tritool.engine.train import fit
+
+    shards, _ = synth
+    # a cpu-small-size model: the tiny test model's load runs no OpenMP-parallel op, so fork never hung on it
+    run = tmp_path / "run"
+    fit(shards, run, override_fit(get_fit_preset("cpu-small"), ["train.steps=1", 'train.cams="2"']))
+    outs = {}
+    for w in (1, 2):
+        outs[w] = tmp_path / f"tok{w}"
+        cmd = [sys.executable, "-m", "tritool", "export-tokens", str(run), "--data", str(shards), "--out",
+               str(outs[w]), "--patch", "8,8,4", "--cams", "2", "--split", "all", "--workers", str(w)]
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stdout + res.stderr
+    files = sorted(p.name for p in outs[1].glob("*.arrow"))
+    assert len(files) == 2  # two scenes, so the pool really ran
+    assert files == sorted(p.name for p in outs[2].glob("*.arrow"))
+    for name in files:
+        assert (outs[1] / name).read_bytes() == (outs[2] / name).read_bytes()
+
+
 def test_discrete_tokens_from_an_fsq_model(tmp_path):
     shards = tmp_path / "s"
     ingest(FakeSource(scenes=("a",), n=2), shards, IngestOptions(command="t"))

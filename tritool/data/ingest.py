@@ -7,6 +7,7 @@ takes every N-th unit, so N machines share one dataset; `merge_manifests` joins 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import shlex
 import sys
@@ -133,12 +134,15 @@ def _call_with_shared(worker: Callable, args):
 
 
 def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_args: Callable, workers: int,
-              progress: Callable[[str, int, int], None] | None = None, shared=None) -> dict[str, dict]:
+              progress: Callable[[str, int, int], None] | None = None, shared=None,
+              start_method: str | None = None) -> dict[str, dict]:
     """Resumable work over units, shared by ingest and token export: `finished(u)` returns the unit's
     part record when it is already done (skipped), else `worker(shared, worker_args(u))` produces it, in
     this process or in a pool of `workers` processes (worker must be a module-level function). `shared`
     (e.g. the source, with its tables read and maps built) goes to each pool process once, through the
-    pool's initializer, and stays warm for all the units that process runs."""
+    pool's initializer, and stays warm for all the units that process runs. `start_method` "spawn" is for
+    work that runs torch: a process forked after torch's OpenMP threads ran can deadlock in its first
+    parallel op (measured: export-tokens --workers 2 hung with fork)."""
     records: dict[str, dict] = {}
     todo = []
     for u in units:
@@ -157,7 +161,9 @@ def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_ar
             if progress:
                 progress(u.id, done, len(units))
     else:
-        with ProcessPoolExecutor(max_workers=workers, initializer=_set_worker_shared, initargs=(shared,)) as pool:
+        ctx = multiprocessing.get_context(start_method) if start_method else None
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_set_worker_shared,
+                                 initargs=(shared,)) as pool:
             futs = {pool.submit(_call_with_shared, worker, worker_args(u)): u for u in todo}
             for fut in as_completed(futs):
                 records[futs[fut].id] = fut.result()

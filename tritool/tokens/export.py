@@ -84,13 +84,11 @@ def _steps(rate_hz: float, opts: ExportOptions) -> tuple[int, int]:
     return int(round(opts.past_s * rate_hz)), int(round(opts.future_s * rate_hz))
 
 
-def export_scene(run_dir: Path, data: Path, scene: str, out_dir: Path, opts: ExportOptions,
+def export_scene(model, cfg, data: Path, scene: str, out_dir: Path, opts: ExportOptions,
                  steps: tuple[int, int]) -> dict:
-    from tritool.engine.train import load_model
-
-    model, cfg, _ = load_model(run_dir, opts.device)
-    if opts.mode == "discrete" and model.fsq is None:
-        raise TritoolError("--mode discrete needs a model trained with FSQ (tritool fit --fsq-levels 8,5,5,5)", run_dir)
+    """Token shards + part record of one scene; model / cfg as `load_model` returns them (on the CPU: moved
+    to opts.device here, a no-op after the first scene of a process)."""
+    model = model.to(opts.device)
     ds = ShardSet(data)
     cams = resolve_cameras(ds.camera_names, opts.cams)
     refs = sorted(ds.refs(scenes=[scene]), key=lambda r: r.frame_index)
@@ -136,8 +134,8 @@ def export_scene(run_dir: Path, data: Path, scene: str, out_dir: Path, opts: Exp
     return record
 
 
-def _export_worker(shared, args):
-    return export_scene(*args)
+def _export_worker(model_and_cfg, args):
+    return export_scene(*model_and_cfg, *args)
 
 
 def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
@@ -176,7 +174,8 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
     remove_stale_tmp(out_dir)
     try:
         records = run_units(units, lambda u: read_part(out_dir, f"tokens-{u.id}"), _export_worker,
-                            lambda u: (run_dir, data, u.id, out_dir, opts, steps), opts.workers, progress)
+                            lambda u: (data, u.id, out_dir, opts, steps), opts.workers, progress,
+                            shared=(model, cfg), start_method="spawn")  # model loaded once, sent once per process
     except BaseException:
         if created and not any(out_dir.glob("parts/*.json")):
             import shutil
