@@ -24,7 +24,8 @@ def fit_cmd(
                                                       "lifting.variant=grid, encoder.backbone=resnet18."),
     device: Optional[str] = typer.Option(None, help="cpu | cuda | cuda:1 (default: cuda when available)."),
 ):
-    """Train the triplane autoencoder (LPIPS + L1, paper §3.3). Ctrl-C saves a checkpoint; --resume continues."""
+    """Train the triplane autoencoder (paper §3.3: LPIPS + L1 in the paper preset, L1 in cpu-small). Ctrl-C saves a
+    checkpoint; --resume continues."""
     import json
 
     from tritool.engine.config import get_fit_preset, override_fit
