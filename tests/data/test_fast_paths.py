@@ -1,16 +1,15 @@
 """The ingest hot paths give the same answers as the plain implementations they replace (issue 3):
-pose checks as `_pose_problem` words them, shard sha256 as a re-read of the file computes it."""
+pose checks (batched) word each problem as before, shard sha256 as a re-read of the file computes it."""
 
 import json
 
 import numpy as np
-import pytest
 
 from tests.data.fixtures import FakeSource
 from tests.data.io_frames import make_frames
 from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardWriter, sha256_file
-from tritool.data.validate import _pose_problem, frame_problems
+from tritool.data.validate import frame_problems, pose_problems
 
 
 def test_part_records_and_manifest_are_plain_json(tmp_path):
@@ -35,34 +34,27 @@ def test_shard_sha256_matches_the_file(tmp_path):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
-def _plain_pose_problems(frame) -> list[str]:
-    out = []
-    if p := _pose_problem(frame.T_world_ego, "T_world_ego"):
-        out.append(p)
-    for c in frame.cameras:
-        where = f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "")
-        if p := _pose_problem(c.T_ego_cam, f"{where} T_ego_cam"):
-            out.append(p)
-        if c.T_world_ego is not None and (p := _pose_problem(c.T_world_ego, f"{where} T_world_ego")):
-            out.append(p)
-    return out
-
-
-@pytest.mark.parametrize("case", range(12))
-def test_pose_checks_same_as_one_at_a_time(case):
+def test_pose_checks_word_each_problem_in_frame_order():
     f = make_frames(1)[0]
-    rng = np.random.default_rng(case)
-    bad = [np.eye(4) * np.array([1, 1, 1 + 9e-5, 1]),  # rotation error just below the 1e-4 limit
-           np.eye(4) * np.array([1, 1, 1 + 2e-4, 1]),  # just above
-           np.diag([1.0, 1.0, -1.0, 1.0]),  # reflection
-           np.full((4, 4), np.nan), np.eye(3), np.eye(4) + np.eye(4, k=-3) * 1e-6]
-    targets = [(f, "T_world_ego")] + [(c, a) for c in f.cameras for a in ("T_ego_cam", "T_world_ego")]
-    for obj, attr in [targets[i] for i in rng.choice(len(targets), size=rng.integers(1, 4), replace=False)]:
-        setattr(obj, attr, bad[rng.integers(len(bad))])
-    if case % 3 == 0:
-        f.cameras[1].T_world_ego = None
+    a, b = f.cameras[0], f.cameras[1]
+    f.T_world_ego = np.full((4, 4), np.nan)
+    a.T_ego_cam = np.diag([1.0, 1.0, -1.0, 1.0])  # a reflection: det -1, so |det - 1| = 2
+    a.T_world_ego = np.eye(4) * np.array([1, 1, 1 + 9e-5, 1])  # rotation error 1.8e-4 > 1e-4
+    b.T_ego_cam = np.eye(4) * np.array([1, 1, 1 + 4e-5, 1])  # 8e-5: below the limit, fine
+    b.T_world_ego = np.eye(3)
+    last = np.eye(4)
+    last[3, 0] = 1e-6
+    f.cameras[2].T_ego_cam = last
+    wa, wb, wc = (f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "") for c in f.cameras[:3])
     got = [p for p in frame_problems(f) if "T_" in p]
-    assert got == _plain_pose_problems(f)
+    assert got == [
+        "T_world_ego has NaN/inf values",
+        f"{wa} T_ego_cam rotation is not orthonormal (error 2)",
+        f"{wa} T_world_ego rotation is not orthonormal (error 0.00018)",
+        f"{wb} T_world_ego has shape (3, 3), expected (4, 4)",
+        f"{wc} T_ego_cam last row is [1e-06, 0.0, 0.0, 1.0], expected [0, 0, 0, 1]",
+    ]
+    assert pose_problems([], []) == [] and pose_problems([np.eye(4)], ["x"]) == [None]
 
 
 def test_nuscenes_frames_do_not_share_calibration_arrays(repo_root):

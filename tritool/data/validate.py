@@ -13,65 +13,56 @@ from tritool.geometry.se3 import rotation_error
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
-def _pose_problem(T, what: str) -> str | None:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        return f"{what} has shape {T.shape}, expected (4, 4)"
-    if not np.isfinite(T).all():
-        return f"{what} has NaN/inf values"
-    err = rotation_error(T[:3, :3])
-    if err > 1e-4:
-        return f"{what} rotation is not orthonormal (error {err:.2g})"
-    if np.abs(T[3] - _LAST_ROW).max() > 1e-8:
-        return f"{what} last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
-    return None
-
-
-def _poses_fine(poses: list) -> list[bool]:
-    """For each pose, True when it certainly passes `_pose_problem` (checked on all of them at once);
-    False means "ask `_pose_problem`", which words the problem (or finds none, close to the limit)."""
-    mats = []
-    for T in poses:
+def pose_problems(poses: list, whats: list[str]) -> list[str | None]:
+    """Rigid-transform check of each pose (None = fine), all in one vectorised pass: ingest checks ~15 poses
+    per frame, and one at a time that cost more than the rest of the frame's checks."""
+    out: list[str | None] = [None] * len(poses)
+    mats, rows = [], []
+    for i, T in enumerate(poses):
         T = np.asarray(T, dtype=np.float64)
-        mats.append(T if T.shape == (4, 4) else np.full((4, 4), np.nan))
+        if T.shape != (4, 4):
+            out[i] = f"{whats[i]} has shape {T.shape}, expected (4, 4)"
+        else:
+            mats.append(T)
+            rows.append(i)
     if not mats:
-        return []
+        return out
     A = np.stack(mats)
-    R = A[:, :3, :3]
-    gram = np.abs(np.einsum("nki,nkj->nij", R, R) - _I3).reshape(len(mats), -1).max(axis=1)
-    det = np.einsum("ni,ni->n", R[:, 0], np.cross(R[:, 1], R[:, 2]))
-    # rotation_error < 1e-4 with a wide margin for rounding; the last-row test is the same as below.
-    ok = (np.isfinite(A).reshape(len(mats), -1).all(axis=1) & (gram < 5e-5) & (np.abs(det - 1.0) < 5e-5)
-          & (np.abs(A[:, 3] - _LAST_ROW).max(axis=1) <= 1e-8))
-    return ok.tolist()
-
-
-_I3 = np.eye(3)
+    finite = np.isfinite(A).all(axis=(1, 2))
+    err = rotation_error(np.where(finite[:, None, None], A, 0.0)[:, :3, :3])
+    last = np.abs(A[:, 3] - _LAST_ROW).max(axis=1)
+    for j, i in enumerate(rows):
+        if not finite[j]:
+            out[i] = f"{whats[i]} has NaN/inf values"
+        elif err[j] > 1e-4:
+            out[i] = f"{whats[i]} rotation is not orthonormal (error {err[j]:.2g})"
+        elif last[j] > 1e-8:
+            out[i] = f"{whats[i]} last row is {A[j, 3].tolist()}, expected [0, 0, 0, 1]"
+    return out
 
 
 def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
     """Every problem found in one frame, as short sentences naming the camera."""
     out = []
-    poses = [frame.T_world_ego]
-    for c in frame.cameras:
-        poses.append(c.T_ego_cam)
+    checks = [(frame.T_world_ego, "T_world_ego", None)]  # (pose, what, camera index)
+    for k, c in enumerate(frame.cameras):
+        where = f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "")
+        checks.append((c.T_ego_cam, f"{where} T_ego_cam", k))
         if c.T_world_ego is not None:
-            poses.append(c.T_world_ego)
-    fine = iter(_poses_fine(poses))
-    if not next(fine) and (p := _pose_problem(frame.T_world_ego, "T_world_ego")):
-        out.append(p)
+            checks.append((c.T_world_ego, f"{where} T_world_ego", k))
+    by_camera: dict[int | None, list[str]] = {}
+    for (_, _, k), msg in zip(checks, pose_problems([T for T, _, _ in checks], [w for _, w, _ in checks])):
+        if msg is not None:
+            by_camera.setdefault(k, []).append(msg)
+    out.extend(by_camera.get(None, []))
     if not frame.cameras:
         out.append("frame has no cameras")
     names = [c.name for c in frame.cameras]
     if len(set(names)) != len(names):
         out.append(f"duplicate camera names {names}")
-    for c in frame.cameras:
+    for k, c in enumerate(frame.cameras):
         where = f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "")
-        if not next(fine) and (p := _pose_problem(c.T_ego_cam, f"{where} T_ego_cam")):
-            out.append(p)
-        if c.T_world_ego is not None and not next(fine) and (
-                p := _pose_problem(c.T_world_ego, f"{where} T_world_ego")):
-            out.append(p)
+        out.extend(by_camera.get(k, []))
         K = np.asarray(c.K, dtype=np.float64)
         if K.shape != (3, 3) or not np.isfinite(K).all():
             out.append(f"{where} K is not a finite 3x3 matrix")

@@ -94,11 +94,13 @@ def transform_points(T_a_b, p_b):
 _I3 = np.eye(3)
 
 
-def rotation_error(R) -> float:
-    """max |R^T R - I| and |det R - 1|: 0 for a proper rotation."""
+def rotation_error(R):
+    """max |R^T R - I| and |det R - 1|: 0 for a proper rotation. R (3, 3) -> float; (..., 3, 3) -> (...)."""
     R = np.asarray(R, dtype=np.float64)
-    det = float(np.dot(R[0], np.cross(R[1], R[2])))  # cheaper than np.linalg.det on a hot path
-    return float(max(np.abs(R.T @ R - _I3).max(), abs(det - 1.0)))
+    # det as a triple product of the rows: cheaper than np.linalg.det on a hot path
+    det = np.einsum("...i,...i->...", R[..., 0, :], np.cross(R[..., 1, :], R[..., 2, :]))
+    err = np.maximum(np.abs(np.swapaxes(R, -1, -2) @ R - _I3).max(axis=(-2, -1)), np.abs(det - 1.0))
+    return float(err) if err.ndim == 0 else err
 
 
 def is_rigid(T, tol: float = 1e-5) -> bool:
