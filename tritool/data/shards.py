@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import mmap
 import os
 import re
 import sys
@@ -48,22 +47,21 @@ def safe_name(unit: str) -> str:
     return stem
 
 
-def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    with open(path, "rb") as f:
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    with open(path, "rb", buffering=0) as f:
         return _sha256_open_file(f, chunk)
 
 
-def _sha256_open_file(f, chunk: int = 1 << 22) -> str:
+def _sha256_open_file(f, chunk: int = 1 << 20) -> str:
+    """sha256 of an open file through one reused buffer: memory stays at `chunk` whatever the file size (an
+    mmap of the whole shard would be as fast but counts every page in the process's RSS: 331 MB peak instead
+    of ~140 MB on a 199 MB MCAP log, benchmarks/mcap_ingest.py)."""
     h = hashlib.sha256()
-    try:  # hash the page cache in place: no copy into Python buffers
-        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
-            h.update(m)
-        return h.hexdigest()
-    except (ValueError, OSError):  # empty file, or one that cannot be mapped: read it
-        pass
+    buf = bytearray(chunk)
+    view = memoryview(buf)
     f.seek(0)
-    while b := f.read(chunk):
-        h.update(b)
+    while n := f.readinto(buf):
+        h.update(view[:n])
     return h.hexdigest()
 
 
@@ -71,10 +69,10 @@ _START_WRITEBACK = hasattr(os, "posix_fadvise") and sys.platform.startswith("lin
 
 
 def _finished_shard_digest(path: Path) -> str:
-    """sha256 of a shard just written (still in the page cache, hashed once, in place); then, on Linux,
+    """sha256 of a shard just written (read back from the page cache, once); then, on Linux,
     start writing it to disk without waiting, so the disk works while the next shards are made (ingest
     fsyncs everything before the manifest, which then only waits for the last ones)."""
-    with open(path, "rb") as f:
+    with open(path, "rb", buffering=0) as f:
         digest = _sha256_open_file(f)
         if _START_WRITEBACK:
             try:  # POSIX_FADV_DONTNEED on dirty pages starts their writeback (clean ones leave the cache)
