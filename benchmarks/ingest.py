@@ -102,7 +102,9 @@ def build_sources(tmp: Path, copies: int, real: Path | None = None, frames_per_s
     write_nuscenes(frames, nus)
     mc = tmp / "mcap"
     mc.mkdir()
-    for name, fs in list(frames.items())[: max(2, copies if frames_per_scene <= 1 else len(frames))]:
+    # one MCAP file per scene; for one-frame copies of a many-scene source only the first `copies` files
+    n_mcap = len(frames) if frames_per_scene > 1 else max(2, copies)
+    for name, fs in list(frames.items())[:n_mcap]:
         write_mcap([dataclasses.replace(f, cameras=[dataclasses.replace(c, depth_bytes=None) for c in f.cameras])
                     for f in fs], mc / f"{name}.mcap")
     return nus, mc

@@ -27,19 +27,21 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             tmp.unlink()
 
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+def write_bytes_atomic(path: str | Path, data: bytes, fsync: bool = True) -> None:
+    """fsync=False leaves durability to the caller (e.g. ingest fsyncs a whole run's files at once)."""
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
 
 
-def write_json_atomic(path: str | Path, obj, compact: bool = False) -> None:
+def write_json_atomic(path: str | Path, obj, compact: bool = False, fsync: bool = True) -> None:
     """indent=2 for files people read; compact=True for big machine-written ones (json's C encoder: the
     indenting one is pure Python, ~0.9 ms per unit of a 100-unit MCAP manifest)."""
     text = json.dumps(obj) if compact else json.dumps(obj, indent=2, sort_keys=False)
-    write_bytes_atomic(path, (text + "\n").encode())
+    write_bytes_atomic(path, (text + "\n").encode(), fsync=fsync)
 
 
 def remove_stale_tmp(folder: str | Path) -> int:

@@ -29,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 
 from tritool import __version__
-from tritool.atomic import atomic_path, write_bytes_atomic, write_json_atomic
+from tritool.atomic import atomic_path, write_json_atomic
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION, FRAME_SCHEMA
 from tritool.errors import TritoolError
@@ -246,16 +246,9 @@ def read_part(out_dir: Path, unit: str, verify: bool = True) -> dict | None:
 
 
 def write_part(out_dir: Path, record: dict, durable: bool = True) -> None:
-    """Atomically (temp name + rename). durable=False leaves out the fsync: ingest fsyncs every unit's
-    shards and part records together before the manifest (`sync_files`), instead of one unit at a time."""
-    # compact JSON: json's C encoder (indent=2 goes through the pure-Python one, ~3x slower per record)
-    path, data = part_path(out_dir, record["unit"]), (json.dumps(record) + "\n").encode()
-    if durable:
-        write_bytes_atomic(path, data)
-        return
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
+    """Atomically (temp name + rename), compact JSON. durable=False leaves out the fsync: ingest fsyncs every
+    unit's shards and part records together before the manifest (`sync_files`), not one unit at a time."""
+    write_json_atomic(part_path(out_dir, record["unit"]), record, compact=True, fsync=durable)
 
 
 def _fsync_path(path: Path) -> None:

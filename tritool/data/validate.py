@@ -44,9 +44,9 @@ def pose_problems(poses: list, whats: list[str]) -> list[str | None]:
 def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
     """Every problem found in one frame, as short sentences naming the camera."""
     out = []
+    wheres = [f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "") for c in frame.cameras]
     checks = [(frame.T_world_ego, "T_world_ego", None)]  # (pose, what, camera index)
-    for k, c in enumerate(frame.cameras):
-        where = f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "")
+    for k, (c, where) in enumerate(zip(frame.cameras, wheres)):
         checks.append((c.T_ego_cam, f"{where} T_ego_cam", k))
         if c.T_world_ego is not None:
             checks.append((c.T_world_ego, f"{where} T_world_ego", k))
@@ -60,8 +60,7 @@ def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
     names = [c.name for c in frame.cameras]
     if len(set(names)) != len(names):
         out.append(f"duplicate camera names {names}")
-    for k, c in enumerate(frame.cameras):
-        where = f"camera {c.name}" + (f" ({c.source_ref})" if c.source_ref else "")
+    for k, (c, where) in enumerate(zip(frame.cameras, wheres)):
         out.extend(by_camera.get(k, []))
         K = np.asarray(c.K, dtype=np.float64)
         if K.shape != (3, 3) or not np.isfinite(K).all():

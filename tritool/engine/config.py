@@ -45,8 +45,8 @@ TRAIN_PRESETS = {
     # cpu-small is L1 only: within a 10-minute CPU budget LPIPS gradients cost held-out PSNR (sample_data/,
     # 600 steps, held-out synth-0002 7 cams: L1 alone 20.05 dB, + LPIPS 0.02 on one 32x32 patch 19.63 dB,
     # in earlier 500-step runs the paper's 0.5 / 0.5 was 1.7 dB below L1 alone). The paper preset keeps them.
-    # 6144 rays x 16 samples (model preset) instead of 4096 x 32: a 15% cheaper step and +0.14 dB at equal
-    # steps, so 2400 steps fit in ~9 minutes on 2 cores. lr 5e-3: +0.37 dB over 3e-3 at 600 steps.
+    # 6144 rays x 16 samples (model preset) instead of 4096 x 32: a 15% cheaper step, as good per step
+    # (20.03 vs 20.05 dB at 600 steps), so 2400 steps fit in ~9 minutes on 2 cores. lr 5e-3: +0.37 dB over 3e-3 at 600 steps.
     "cpu-small": TrainConfig(steps=2400, rays_per_step=6144, lpips_patches=0, lambda_lpips=0.0, lr=5e-3),
     "paper": TrainConfig(steps=100_000, frames_per_step=1, rays_per_step=8192, lpips_patches=4, lr=4e-4,
                          warmup_steps=1000, checkpoint_every=2000, num_workers=4),
