@@ -72,10 +72,35 @@ def _shifted(f, scene: str, index: int, dt_ns: int):
     return dataclasses.replace(f, scene=scene, frame_index=index, timestamp_ns=f.timestamp_ns + dt_ns, cameras=cams)
 
 
+def _distinct(jpeg: bytes, k: int) -> bytes:
+    """Copy k of a JPEG as a different image of the same size: shifted by (k, 3k) pixels and re-encoded.
+    Byte-identical copies would be unrealistic: in an MCAP file zstd finds the repeats inside a chunk and
+    shrinks the log by 25% (real JPEGs do not compress: 869,230 -> 869,320 bytes for the six nuScenes
+    images), which makes `cp` of the log look faster than any ingest of its frames could be. Quality 78
+    keeps the nuScenes images at about their original size."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_UNCHANGED)
+    ok, enc = cv2.imencode(".jpg", np.roll(img, (k, 3 * k), axis=(0, 1)), [cv2.IMWRITE_JPEG_QUALITY, 78])
+    assert ok
+    return enc.tobytes()
+
+
+def _copy_frame(f, k: int):
+    """Frame f with every camera's image replaced by its k-th distinct copy (k = 0: the original bytes)."""
+    if k == 0:
+        return f
+    cams = [dataclasses.replace(c, image_bytes=_distinct(c.image_bytes, k)) if c.image_format == "jpeg" else c
+            for c in f.cameras]
+    return dataclasses.replace(f, cameras=cams)
+
+
 def build_sources(tmp: Path, copies: int, real: Path | None = None, frames_per_scene: int = 1):
-    """copies of every scene of the source, as nuScenes and MCAP layouts. frames_per_scene > 1 groups the
-    copies of a scene into scenes (= units: one MCAP file each) of that many frames, 0.5 s apart, as real
-    logs hold tens of frames per scene; 1 keeps each copy its own scene (per-unit costs count the most)."""
+    """copies of every scene of the source, as nuScenes and MCAP layouts, each copy's images shifted and
+    re-encoded (`_distinct`). frames_per_scene > 1 groups the copies of a scene into scenes (= units: one
+    MCAP file each) of that many frames, 0.5 s apart, as real logs hold tens of frames per scene; 1 keeps
+    each copy its own scene (per-unit costs count the most)."""
     from tritool.data.shards import ShardSet
     from tritool.data.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
@@ -90,6 +115,7 @@ def build_sources(tmp: Path, copies: int, real: Path | None = None, frames_per_s
     frames = {}
     for k in range(copies):
         for s, fs in by_scene.items():
+            fs = [_copy_frame(f, k) for f in fs]
             if frames_per_scene <= 1:
                 name = f"{s}-copy{k:02d}"
                 frames[name] = [dataclasses.replace(f, scene=name) for f in fs]

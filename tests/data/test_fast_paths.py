@@ -79,3 +79,30 @@ def test_everything_fsynced_before_the_manifest(tmp_path, monkeypatch):
     synced = {name for kind, name in events if kind == "fsync"}
     assert {s["file"] for s in m["shards"]} | {f"{u}.json" for u in m["units"]} <= synced
     assert events[-1] == ("write", "manifest.json")
+
+
+def test_background_write_error_surfaces_and_abort_leaves_nothing(tmp_path, monkeypatch):
+    """A failure in the shard writer's thread (disk full, say) is raised in the caller, by the next
+    write() or by close(), and abort() then removes every shard of the unit, renamed or not."""
+    import pytest
+
+    import tritool.data.shards as shards
+
+    real = shards._write_batch
+    calls = []
+
+    def failing(writer, sink, hash, batch):
+        calls.append(1)
+        if len(calls) == 4:
+            raise OSError(28, "No space left on device")
+        real(writer, sink, hash, batch)
+
+    monkeypatch.setattr(shards, "_write_batch", failing)
+    w = ShardWriter(tmp_path, "u", max_bytes=3000, max_pending=1)
+    with pytest.raises(OSError, match="No space left"):
+        for f in make_frames(8):
+            w.write(f)
+        w.close()
+    assert w.shards, "the first shards were finished (renamed) before the failure"
+    w.abort()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

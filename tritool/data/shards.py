@@ -21,6 +21,8 @@ import math
 import os
 import re
 import sys
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -47,39 +49,50 @@ def safe_name(unit: str) -> str:
     return stem
 
 
+class _ReadBackSha256:
+    """sha256 of a file as it grows, read back (from the page cache) through one reused buffer: memory stays
+    at `chunk` whatever the file size (an mmap of the whole shard would be as fast but counts every page in
+    the process's RSS: 331 MB peak instead of ~140 MB on a 199 MB MCAP log, benchmarks/mcap_ingest.py)."""
+
+    def __init__(self, path: Path, chunk: int = 1 << 20):
+        self.file = open(path, "rb", buffering=0)
+        self.hash = hashlib.sha256()
+        self._buf = bytearray(chunk)
+        self._view = memoryview(self._buf)
+
+    def update_to(self, end: int | None = None) -> None:
+        """Hash the bytes from where the last call stopped up to offset `end` (None: the end of the file)."""
+        while end is None or self.file.tell() < end:
+            want = len(self._buf) if end is None else min(len(self._buf), end - self.file.tell())
+            n = self.file.readinto(self._view[:want])
+            if not n:
+                break
+            self.hash.update(self._view[:n])
+
+    def close(self) -> None:
+        self.file.close()
+
+
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    with open(path, "rb", buffering=0) as f:
-        return _sha256_open_file(f, chunk)
-
-
-def _sha256_open_file(f, chunk: int = 1 << 20) -> str:
-    """sha256 of an open file through one reused buffer: memory stays at `chunk` whatever the file size (an
-    mmap of the whole shard would be as fast but counts every page in the process's RSS: 331 MB peak instead
-    of ~140 MB on a 199 MB MCAP log, benchmarks/mcap_ingest.py)."""
-    h = hashlib.sha256()
-    buf = bytearray(chunk)
-    view = memoryview(buf)
-    f.seek(0)
-    while n := f.readinto(buf):
-        h.update(view[:n])
-    return h.hexdigest()
+    h = _ReadBackSha256(path, chunk)
+    try:
+        h.update_to()
+    finally:
+        h.close()
+    return h.hash.hexdigest()
 
 
 _START_WRITEBACK = hasattr(os, "posix_fadvise") and sys.platform.startswith("linux")
 
 
-def _finished_shard_digest(path: Path) -> str:
-    """sha256 of a shard just written (read back from the page cache, once); then, on Linux,
-    start writing it to disk without waiting, so the disk works while the next shards are made (ingest
-    fsyncs everything before the manifest, which then only waits for the last ones)."""
-    with open(path, "rb", buffering=0) as f:
-        digest = _sha256_open_file(f)
-        if _START_WRITEBACK:
-            try:  # POSIX_FADV_DONTNEED on dirty pages starts their writeback (clean ones leave the cache)
-                os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
-            except OSError:
-                pass
-    return digest
+def _start_writeback(fd: int) -> None:
+    """On Linux, start writing a finished file to disk without waiting, so the disk works while the next
+    shards are made (ingest fsyncs everything before the manifest, which then only waits for the last ones)."""
+    if _START_WRITEBACK:
+        try:  # POSIX_FADV_DONTNEED on dirty pages starts their writeback (clean ones leave the cache)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        except OSError:
+            pass
 
 
 def _mat(a, n: int) -> list[float]:
@@ -150,18 +163,26 @@ def row_to_frame(row: dict, source_ref: str = "") -> Frame:
 class ShardWriter:
     """Writes one unit's rows into size-limited shards `<stem>-NNNNN.arrow` (temp name + rename).
 
-    Frames by default; token export passes its own schema and row function."""
+    Frames by default; token export passes its own schema and row function. Rows become record batches in
+    the calling thread; one background thread writes them, keeps the shard's sha256 up to date (reading each
+    batch back from the page cache) and finishes the shard. Arrow's writes and hashlib run without the GIL,
+    so the disk copy and the hash overlap the adapter's Python instead of following it. At most
+    `max_pending` batches wait for that thread, so memory stays bounded; its errors surface in the next
+    write() or close()."""
 
     def __init__(self, out_dir: Path, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES,
-                 schema: pa.Schema = FRAME_SCHEMA, to_row=frame_to_row):
+                 schema: pa.Schema = FRAME_SCHEMA, to_row=frame_to_row, max_pending: int = 2):
         self.out_dir = Path(out_dir)
         self.schema = schema
         self.to_row = to_row
         self.stem = safe_name(unit)
         self.max_bytes = max_bytes
+        self.max_pending = max_pending
         self.shards: list[dict] = []
         self._index = 0
-        self._sink = self._writer = self._ctx = self._tmp = None
+        self._sink = self._writer = self._ctx = self._tmp = self._hash = None
+        self._io: ThreadPoolExecutor | None = None
+        self._pending: deque[Future] = deque()
         self._rows = 0
         self._bytes = 0
         self._scenes: list[str] = []
@@ -173,6 +194,9 @@ class ShardWriter:
         self._path = path
         self._sink = pa.OSFile(str(self._tmp), "wb")
         self._writer = pa.ipc.new_file(self._sink, self.schema)
+        self._hash = _ReadBackSha256(self._tmp)
+        if self._io is None:
+            self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer")
         self._rows = self._bytes = 0
         self._scenes = []
 
@@ -180,7 +204,7 @@ class ShardWriter:
         if self._writer is None:
             self._open()
         batch = pa.RecordBatch.from_pylist([self.to_row(frame)], schema=self.schema)
-        self._writer.write_batch(batch)
+        self._submit(_write_batch, self._writer, self._sink, self._hash, batch)
         self._rows += 1
         self._bytes += batch.nbytes
         if not self._scenes or self._scenes[-1] != frame.scene:
@@ -189,37 +213,74 @@ class ShardWriter:
         if self._bytes >= self.max_bytes:
             self._close_current()
 
+    def _submit(self, fn, *args) -> None:
+        self._pending.append(self._io.submit(fn, *args))
+        while len(self._pending) > self.max_pending:
+            self._pending.popleft().result()
+
+    def _drain(self, raise_errors: bool = True) -> None:
+        while self._pending:
+            fut = self._pending.popleft()
+            if raise_errors:
+                fut.result()
+            else:
+                fut.exception()  # waits; the error that is being handled already says what went wrong
+
     def _close_current(self):
         if self._writer is None:
             return
-        self._writer.close()
-        self._sink.close()
+        self._submit(_finish_shard, self._writer, self._sink, self._hash)
+        self._drain()
         size = self._tmp.stat().st_size
-        digest = _finished_shard_digest(self._tmp)
+        digest = self._hash.hash.hexdigest()
         self._ctx.__exit__(None, None, None)  # rename into place
         self.shards.append(
             {"file": self._path.name, "rows": self._rows, "bytes": size, "sha256": digest, "scenes": self._scenes}
         )
-        self._writer = self._sink = self._ctx = None
+        self._writer = self._sink = self._ctx = self._hash = None
         self._index += 1
 
     def close(self) -> list[dict]:
-        self._close_current()
+        try:
+            self._close_current()
+        finally:
+            self._shutdown()
         return self.shards
 
     def abort(self) -> None:
         """Drop the shard being written and every shard this writer already renamed."""
+        self._drain(raise_errors=False)
         if self._writer is not None:
-            try:
-                self._writer.close()
-                self._sink.close()
-            except Exception:
-                pass
+            for closer in (self._writer.close, self._sink.close, self._hash.close):
+                try:
+                    closer()
+                except Exception:
+                    pass
             self._ctx.__exit__(RuntimeError, None, None)
-            self._writer = None
+            self._writer = self._sink = self._ctx = self._hash = None
+        self._shutdown()
         for s in self.shards:
             (self.out_dir / s["file"]).unlink(missing_ok=True)
         self.shards = []
+
+    def _shutdown(self) -> None:
+        if self._io is not None:
+            self._io.shutdown(wait=True)
+            self._io = None
+
+
+def _write_batch(writer, sink, hash: _ReadBackSha256, batch: pa.RecordBatch) -> None:
+    """ShardWriter's background thread: append one batch and hash what it added."""
+    writer.write_batch(batch)
+    hash.update_to(sink.tell())
+
+
+def _finish_shard(writer, sink, hash: _ReadBackSha256) -> None:
+    writer.close()  # the footer
+    sink.close()
+    hash.update_to()
+    _start_writeback(hash.file.fileno())
+    hash.close()
 
 
 # ---------------------------------------------------------------------------------------------- parts
