@@ -147,3 +147,25 @@ def test_reparent_static_kind_and_prune():
     np.testing.assert_allclose(tree.lookup("w", "v", int(5.5 * SEC))[:3, 3], [5.5, 0, 0])  # kept sample 5
     with pytest.raises(TfLookupError):
         tree.lookup("w", "v", 3 * SEC)
+
+
+def test_cached_static_routes_follow_new_values_and_new_edges():
+    """lookup() keeps the route between two frames and the transform of an all-static route; a static edge
+    that gets a new value, a new edge on the route, and a caller that changes the returned matrix must
+    all be seen by the next lookup."""
+    tree = _rig_tree()
+    T = tree.lookup("base_link", "camera_optical_frame", 0)
+    T[:3, 3] = 99.0  # the caller's copy
+    np.testing.assert_allclose(tree.lookup("base_link", "camera_optical_frame", 0)[:3, 3], [2, 0, 1], atol=1e-12)
+    rev = tree.static_rev
+    tree.add_xyzw("base_link", "camera_link", [2, 0, 1], [0, 0, 0, 1], static=True)  # same value again
+    assert tree.static_rev == rev
+    tree.add_xyzw("base_link", "camera_link", [3, 0, 1], [0, 0, 0, 1], static=True)  # moved camera
+    np.testing.assert_allclose(tree.lookup("base_link", "camera_optical_frame", 0)[:3, 3], [3, 0, 1], atol=1e-12)
+    # re-parenting camera_link onto a new, moving frame: the route now has a time-varying edge
+    tree.add_xyzw("base_link", "mast", [0, 0, 0], [0, 0, 0, 1], stamp_ns=0)
+    tree.add_xyzw("base_link", "mast", [0, 0, 4], [0, 0, 0, 1], stamp_ns=10 * SEC)
+    tree.add_xyzw("mast", "camera_link", [3, 0, 1], [0, 0, 0, 1], static=True)
+    assert tree.chain("base_link", "camera_optical_frame") == ["camera_optical_frame", "camera_link", "mast"]
+    np.testing.assert_allclose(tree.lookup("base_link", "camera_optical_frame", 5 * SEC)[:3, 3], [3, 0, 3],
+                               atol=1e-12)

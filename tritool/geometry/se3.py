@@ -6,16 +6,20 @@ Every quaternion argument names its order: `q_wxyz` (nuScenes, Hamilton, scalar 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
 def quat_wxyz_to_R(q_wxyz) -> np.ndarray:
     """Unit quaternion (w, x, y, z), normalised here, -> rotation matrix (3, 3)."""
     q = np.asarray(q_wxyz, dtype=np.float64)
-    n = np.linalg.norm(q)
-    if not np.isfinite(n) or n < 1e-12:
+    # Python floats, not numpy scalars: ~4x faster for the one-quaternion calls of log adapters.
+    w, x, y, z = q.tolist()
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(n) or n < 1e-12:
         raise ValueError(f"quaternion {q.tolist()} is not a finite non-zero quaternion")
-    w, x, y, z = q / n
+    w, x, y, z = w / n, x / n, y / n, z / n
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -27,7 +31,7 @@ def quat_wxyz_to_R(q_wxyz) -> np.ndarray:
 
 def quat_xyzw_to_R(q_xyzw) -> np.ndarray:
     """Unit quaternion (x, y, z, w) -> rotation matrix (3, 3)."""
-    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64)
+    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64).tolist()
     return quat_wxyz_to_R([w, x, y, z])
 
 

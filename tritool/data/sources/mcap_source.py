@@ -65,6 +65,7 @@ import contextlib
 import functools
 import io
 import json
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -223,6 +224,17 @@ def _image(obj, family: str, kind: str, json_encoded: bool) -> _Img:
                 step=int(_get(obj, "step", 0) or 0), bigendian=bool(_get(obj, "is_bigendian", 0) or 0))
 
 
+def _calibration_key(obj, family: str) -> tuple:
+    """What `_calibration` reads from a message, less its stamp (which it does not use): cameras publish
+    the same calibration with every image, so equal keys can share one validated `_Cal`."""
+    if family == "ros2":
+        fid, K, D = _get(_get(obj, "header"), "frame_id"), _get(obj, "k"), _get(obj, "d")
+    else:
+        fid, K, D = _get(obj, "frame_id"), _get(obj, "K"), _get(obj, "D")
+    return (fid, _get(obj, "width"), _get(obj, "height"), _get(obj, "distortion_model"),
+            tuple(K or ()), tuple(D or ()))
+
+
 def _calibration(obj, family: str) -> _Cal:
     if family == "ros2":
         header = _get(obj, "header")
@@ -282,8 +294,8 @@ def _transforms(obj, schema_name: str, family: str) -> list[tuple[str, str, int,
         xyz = [float(_get(t, k, 0.0) or 0.0) for k in "xyz"] if t is not None else [0.0, 0.0, 0.0]
         # Quaternion fields read by name, x, y, z, w (ROS/Foxglove order); an absent rotation is identity.
         xyzw = [float(_get(q, k, 0.0) or 0.0) for k in "xyzw"] if has_q else [0.0, 0.0, 0.0, 1.0]
-        n = float(np.linalg.norm(xyzw))
-        if not (np.isfinite(xyz).all() and np.isfinite(n)) or abs(n - 1.0) > 1e-3:
+        n = math.sqrt(sum(v * v for v in xyzw))
+        if not (all(math.isfinite(v) for v in xyz) and math.isfinite(n)) or abs(n - 1.0) > 1e-3:
             raise ValueError(f"transform {parent!r} <- {child!r}: rotation (x,y,z,w)={xyzw} is not a unit quaternion"
                              f" or translation {xyz} is not finite")
         if not parent or not child:
@@ -594,6 +606,7 @@ class _UnitReader:
         self.channels: dict[int, _Channel] = {}
         self.cameras: dict[str, _Camera] = {}  # by image topic
         self.calibs: dict[str, _Cal] = {}  # calibration topic -> latest valid message
+        self._calib_by_key: dict[str, tuple[tuple, _Cal]] = {}  # topic -> (_calibration_key, its _Cal)
         self.calib_topics: set[str] = set()
         self.rig: list[str] | None = None  # image topics of the cameras in this unit's frames
         self.excluded: set[str] = set()
@@ -830,7 +843,10 @@ class _UnitReader:
             if info.kind == "image":
                 img = _image(obj, info.family, info.subkind, info.json)
             elif info.kind == "calib":
-                cal = _calibration(obj, info.family)
+                key = _calibration_key(obj, info.family)
+                seen = self._calib_by_key.get(channel.topic)
+                cal = seen[1] if seen is not None and seen[0] == key else _calibration(obj, info.family)
+                self._calib_by_key[channel.topic] = (key, cal)
             else:
                 tfs = _transforms(obj, info.schema_name, info.family)
         except Exception as e:  # DecodeError, CDR underflow, bad base64, missing fields, bad values

@@ -12,6 +12,10 @@ is interpolated between the two stamps around `t_ns` (slerp on rotation, linear 
 `tritool.geometry.se3.interpolate_T`); outside its stamps it is only used when the nearest stamp is within
 `tolerance_ns` (tf2 never extrapolates; the tolerance covers a log's first/last image). `prune()` keeps
 the history bounded on long logs.
+
+Ingest asks the same few questions for every image (vehicle <- camera, world <- vehicle), so the route
+between two frames is kept until the tree's shape changes, and the transform of an all-static route
+until one of its static edges changes value.
 """
 
 from __future__ import annotations
@@ -26,6 +30,18 @@ from tritool.geometry.se3 import T_from_quat_xyzw, interpolate_T, invert_T
 
 class TfLookupError(Exception):
     """A lookup that cannot be answered (frames not connected, or no transform at that time)."""
+
+
+@dataclass
+class _Route:
+    """Edges between two frames: child frames upwards from the source and from the target to their
+    common ancestor; T is the cached transform when every edge is static (valid for static_rev)."""
+
+    up_source: list[str]
+    up_target: list[str]
+    static: bool
+    T: np.ndarray | None = None
+    static_rev: int = -1
 
 
 @dataclass
@@ -46,8 +62,11 @@ class TfTree:
         self.tolerance_ns = int(tolerance_ns)
         self._edges: dict[str, _Edge] = {}
         self.version = 0  # bumped whenever the tree's shape changes (new edge, new parent)
+        self.static_rev = 0  # bumped whenever a static edge gets a different value
         self.reparented = 0
         self._frames_cache: tuple[int, set[str]] | None = None
+        self._routes: dict[tuple[str, str], _Route | None] = {}
+        self._routes_version = 0
 
     # ------------------------------------------------------------------------------------ building
     def add(self, parent: str, child: str, T_parent_child: np.ndarray, stamp_ns: int = 0, static: bool = False):
@@ -67,6 +86,8 @@ class TfTree:
         # As in tf2, an edge keeps the kind it was first seen with: a static edge published again on
         # /tf stays static (latest value), a time-varying one published on /tf_static gains a sample.
         if e.static:
+            if not (e.mats and np.array_equal(e.mats[0], T)):
+                self.static_rev += 1
             e.stamps, e.mats = [int(stamp_ns)], [T]
             return
         i = bisect_left(e.stamps, int(stamp_ns))
@@ -122,16 +143,30 @@ class TfTree:
                 raise TfLookupError(f"cycle in the TF tree above {frame!r}")
         return path
 
+    def _route(self, target: str, source: str) -> _Route | None:
+        """The edges between two frames (None when not connected), cached until the tree's shape changes."""
+        if self._routes_version != self.version:
+            self._routes.clear()
+            self._routes_version = self.version
+        key = (target, source)
+        if key in self._routes:
+            return self._routes[key]
+        up_s, up_t = self._path_to_root(source), self._path_to_root(target)
+        common = set(up_t)
+        anc = next((f for f in up_s if f in common), None)
+        route = None
+        if anc is not None:
+            up_s, up_t = up_s[: up_s.index(anc)], up_t[: up_t.index(anc)]
+            route = _Route(up_s, up_t, all(self._edges[c].static for c in up_s + up_t))
+        self._routes[key] = route
+        return route
+
     def chain(self, target: str, source: str) -> list[str] | None:
         """Child frames of the edges between target and source (None when not connected)."""
         if target == source:
             return []
-        up_s, up_t = self._path_to_root(source), self._path_to_root(target)
-        common = set(up_t)
-        anc = next((f for f in up_s if f in common), None)
-        if anc is None:
-            return None
-        return up_s[: up_s.index(anc)] + up_t[: up_t.index(anc)]
+        route = self._route(target, source)
+        return None if route is None else route.up_source + route.up_target
 
     def connected(self, a: str, b: str) -> bool:
         return self.chain(a, b) is not None
@@ -174,17 +209,19 @@ class TfTree:
         for f in (target, source):
             if f not in known:
                 raise TfLookupError(f"frame {f!r} is not in the TF tree (frames: {sorted(self.frames())})")
-        up_s, up_t = self._path_to_root(source), self._path_to_root(target)
-        common = set(up_t)
-        anc = next((f for f in up_s if f in common), None)
-        if anc is None:
+        route = self._route(target, source)
+        if route is None:
             raise TfLookupError(
                 f"frames {target!r} and {source!r} are not connected in the TF tree "
-                f"(roots {up_t[-1]!r} and {up_s[-1]!r})"
+                f"(roots {self._path_to_root(target)[-1]!r} and {self._path_to_root(source)[-1]!r})"
             )
-        T_anc_source = self._compose(up_s[: up_s.index(anc)], t_ns)
-        T_anc_target = self._compose(up_t[: up_t.index(anc)], t_ns)
-        return invert_T(T_anc_target) @ T_anc_source
+        if route.static and route.T is not None and route.static_rev == self.static_rev:
+            return route.T.copy()  # a copy: callers keep (and may change) what they get
+        T = invert_T(self._compose(route.up_target, t_ns)) @ self._compose(route.up_source, t_ns)
+        if route.static:
+            route.T, route.static_rev = T, self.static_rev
+            return T.copy()
+        return T
 
     def _compose(self, children_upwards: list[str], t_ns: int) -> np.ndarray:
         """T_ancestor_frame for the path frame -> ... -> ancestor (children listed from the frame up)."""
