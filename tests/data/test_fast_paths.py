@@ -106,3 +106,30 @@ def test_background_write_error_surfaces_and_abort_leaves_nothing(tmp_path, monk
     assert w.shards, "the first shards were finished (renamed) before the failure"
     w.abort()
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_frame_with_another_camera_set_is_refused_or_skipped(tmp_path):
+    """The unit's rig comes from its first frame; a later frame with other cameras is an error naming both
+    sets (or, with skip_bad, a counted skip). The same cameras in another order are fine: they are put in
+    the rig's order (front first)."""
+    import pytest
+
+    from tritool.data.shards import ShardSet
+    from tritool.errors import TritoolError
+
+    class OddFrames(FakeSource):
+        def frames(self, unit):
+            for f in super().frames(unit):
+                if f.frame_index == 1:
+                    f.cameras.reverse()
+                if f.frame_index == 2:
+                    f.cameras[0].name = "CAM_LEFT"
+                yield f
+
+    with pytest.raises(TritoolError, match=r"cameras \['CAM_LEFT', 'CAM_FRONT'\] differ from the unit's "
+                                           r"\['CAM_FRONT', 'CAM_BACK'\]"):
+        ingest(OddFrames(scenes=["a"]), tmp_path / "strict", IngestOptions(command="t"))
+    m = ingest(OddFrames(scenes=["a"]), tmp_path / "skip", IngestOptions(command="t", skip_bad=True))
+    assert m["totals"]["frames"] == 2 and len(m["skipped"]) == 1 and "CAM_LEFT" in m["skipped"][0]["reason"]
+    ds = ShardSet(tmp_path / "skip")
+    assert [[c.name for c in f.cameras] for f in ds.iter_frames()] == [["CAM_FRONT", "CAM_BACK"]] * 2

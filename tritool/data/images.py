@@ -39,7 +39,8 @@ def check_encoded(data: bytes, fmt: str, where: str, width: int | None = None, h
     from PIL import Image
 
     try:
-        with Image.open(io.BytesIO(data)) as im:
+        # Only the sniffed format's plugin: Image.open would otherwise also try the others' signatures.
+        with Image.open(io.BytesIO(data), formats=[fmt.upper()]) as im:
             w, h = im.size
     except Exception as e:  # Pillow raises several types for corrupt headers
         raise TritoolError(f"corrupt {fmt} header ({e})", where) from None

@@ -82,12 +82,12 @@ def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_s
             if ts_prev is not None and frame.timestamp_ns <= ts_prev:
                 problems.append(f"timestamp {frame.timestamp_ns} not after previous frame's {ts_prev}")
             if not problems:
-                frame_rig = rig_summary(frame)
-                if rig is None:
-                    rig = frame_rig
-                elif [c["name"] for c in frame_rig] != [c["name"] for c in rig]:
+                if rig is None:  # the unit's rig (and its camera order) is its first good frame's
+                    rig = rig_summary(frame)
+                    order = {c["name"]: i for i, c in enumerate(rig)}
+                elif sorted(c.name for c in frame.cameras) != sorted(order):
                     problems.append(
-                        f"cameras {[c['name'] for c in frame_rig]} differ from the unit's {[c['name'] for c in rig]}"
+                        f"cameras {[c.name for c in frame.cameras]} differ from the unit's {[c['name'] for c in rig]}"
                     )
             if problems:
                 where = frame.source_ref or f"{unit.id} frame {frame.frame_index}"
@@ -95,8 +95,7 @@ def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_s
                     raise TritoolError("; ".join(problems), where)
                 skipped.append({"where": where, "reason": "; ".join(problems)})
                 continue
-            order = [c["name"] for c in rig]
-            frame.cameras.sort(key=lambda c: order.index(c.name))
+            frame.cameras.sort(key=lambda c: order[c.name])
             writer.write(frame)
             last_ts[frame.scene] = frame.timestamp_ns
             s = scenes.setdefault(frame.scene, {"name": frame.scene, "frames": 0, "t_start_ns": frame.timestamp_ns})
