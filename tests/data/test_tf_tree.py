@@ -157,6 +157,9 @@ def test_cached_static_routes_follow_new_values_and_new_edges():
     T = tree.lookup("base_link", "camera_optical_frame", 0)
     T[:3, 3] = 99.0  # the caller's copy
     np.testing.assert_allclose(tree.lookup("base_link", "camera_optical_frame", 0)[:3, 3], [2, 0, 1], atol=1e-12)
+    T = tree.lookup("map", "base_link", 10 * SEC)  # one time-varying edge, at one of its own stamps
+    T[:3, 3] = 99.0
+    np.testing.assert_allclose(tree.lookup("map", "base_link", 10 * SEC)[:3, 3], [10, 0, 0], atol=1e-12)
     rev = tree.static_rev
     tree.add_xyzw("base_link", "camera_link", [2, 0, 1], [0, 0, 0, 1], static=True)  # same value again
     assert tree.static_rev == rev

@@ -607,6 +607,7 @@ class _UnitReader:
         self.cameras: dict[str, _Camera] = {}  # by image topic
         self.calibs: dict[str, _Cal] = {}  # calibration topic -> latest valid message
         self._calib_by_key: dict[str, tuple[tuple, _Cal]] = {}  # topic -> (_calibration_key, its _Cal)
+        self._extra: dict[tuple[str, str], str] = {}  # (topic, frame_id) -> CameraImage.extra_json
         self.calib_topics: set[str] = set()
         self.rig: list[str] | None = None  # image topics of the cameras in this unit's frames
         self.excluded: set[str] = set()
@@ -1049,6 +1050,12 @@ class _UnitReader:
                     cameras=cams, source_ref=where)
         self.n_frames += 1
 
+    def _extra_json(self, topic: str, frame_id: str) -> str:
+        key = (topic, frame_id)
+        if key not in self._extra:  # the same few strings for every frame
+            self._extra[key] = json.dumps({"topic": topic, "frame_id": frame_id}, sort_keys=True)
+        return self._extra[key]
+
     def _camera(self, topic: str, img: _Img, where: str) -> CameraImage:
         cam = self.cameras[topic]
         cal = self._calib(topic)
@@ -1086,6 +1093,6 @@ class _UnitReader:
             distortion_model=cal.model,
             distortion=cal.D.copy(),
             T_world_ego=T_world_ego,
-            extra_json=json.dumps({"topic": topic, "frame_id": cam.frame_id}, sort_keys=True),
+            extra_json=self._extra_json(topic, cam.frame_id),
             source_ref=f"{self.path} topic {topic} t={img.stamp_ns}",
         )

@@ -217,7 +217,11 @@ class TfTree:
             )
         if route.static and route.T is not None and route.static_rev == self.static_rev:
             return route.T.copy()  # a copy: callers keep (and may change) what they get
-        T = invert_T(self._compose(route.up_target, t_ns)) @ self._compose(route.up_source, t_ns)
+        T = self._compose(route.up_source, t_ns)
+        if route.up_target:  # else the target is the common ancestor (e.g. vehicle <- camera, world <- vehicle)
+            T = invert_T(self._compose(route.up_target, t_ns)) @ T
+        elif len(route.up_source) == 1:
+            T = T.copy()  # the edge's own matrix: callers keep (and may change) what they get
         if route.static:
             route.T, route.static_rev = T, self.static_rev
             return T.copy()
@@ -225,7 +229,9 @@ class TfTree:
 
     def _compose(self, children_upwards: list[str], t_ns: int) -> np.ndarray:
         """T_ancestor_frame for the path frame -> ... -> ancestor (children listed from the frame up)."""
-        T = np.eye(4)
-        for c in children_upwards:
+        if not children_upwards:
+            return np.eye(4)
+        T = self.edge_at(children_upwards[0], t_ns)
+        for c in children_upwards[1:]:
             T = self.edge_at(c, t_ns) @ T
         return T
