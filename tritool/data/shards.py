@@ -234,6 +234,9 @@ class ShardWriter:
         size = self._tmp.stat().st_size
         digest = self._hash.hash.hexdigest()
         self._ctx.__exit__(None, None, None)  # rename into place
+        # Flushed to disk by the writer's thread while this process goes on with its next unit; not
+        # waited for (ingest fsyncs every shard again, cheaply by then, before the manifest).
+        self._io.submit(_fsync_path, self._path)
         self.shards.append(
             {"file": self._path.name, "rows": self._rows, "bytes": size, "sha256": digest, "scenes": self._scenes}
         )
@@ -244,7 +247,7 @@ class ShardWriter:
         try:
             self._close_current()
         finally:
-            self._shutdown()
+            self._shutdown(wait=False)  # its last fsync may still run
         return self.shards
 
     def abort(self) -> None:
@@ -263,9 +266,9 @@ class ShardWriter:
             (self.out_dir / s["file"]).unlink(missing_ok=True)
         self.shards = []
 
-    def _shutdown(self) -> None:
+    def _shutdown(self, wait: bool = True) -> None:
         if self._io is not None:
-            self._io.shutdown(wait=True)
+            self._io.shutdown(wait=wait)
             self._io = None
 
 
