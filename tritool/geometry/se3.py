@@ -11,22 +11,25 @@ import math
 import numpy as np
 
 
-def quat_wxyz_to_R(q_wxyz) -> np.ndarray:
-    """Unit quaternion (w, x, y, z), normalised here, -> rotation matrix (3, 3)."""
+def _rotation_rows(q_wxyz) -> tuple[tuple[float, float, float], ...]:
+    """The rows of the rotation of a quaternion (w, x, y, z), normalised here, as Python floats: numpy
+    scalar arithmetic would cost ~4x more in the one-quaternion-at-a-time calls of log adapters."""
     q = np.asarray(q_wxyz, dtype=np.float64)
-    # Python floats, not numpy scalars: ~4x faster for the one-quaternion calls of log adapters.
     w, x, y, z = q.tolist()
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-12:
         raise ValueError(f"quaternion {q.tolist()} is not a finite non-zero quaternion")
     w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
     )
+
+
+def quat_wxyz_to_R(q_wxyz) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), normalised here, -> rotation matrix (3, 3)."""
+    return np.array(_rotation_rows(q_wxyz))
 
 
 def quat_xyzw_to_R(q_xyzw) -> np.ndarray:
@@ -70,11 +73,14 @@ def make_T(R, t) -> np.ndarray:
 
 
 def T_from_quat_wxyz(q_wxyz, t) -> np.ndarray:
-    return make_T(quat_wxyz_to_R(q_wxyz), t)
+    """Quaternion (w, x, y, z) and translation (3,) -> T (4, 4), built in one go (see _rotation_rows)."""
+    (r0, r1, r2), (tx, ty, tz) = _rotation_rows(q_wxyz), np.asarray(t, dtype=np.float64).tolist()
+    return np.array([(*r0, tx), (*r1, ty), (*r2, tz), (0.0, 0.0, 0.0, 1.0)])
 
 
 def T_from_quat_xyzw(q_xyzw, t) -> np.ndarray:
-    return make_T(quat_xyzw_to_R(q_xyzw), t)
+    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64).tolist()
+    return T_from_quat_wxyz([w, x, y, z], t)
 
 
 def invert_T(T) -> np.ndarray:
