@@ -36,14 +36,23 @@ def check_encoded(data: bytes, fmt: str, where: str, width: int | None = None, h
         raise TritoolError(f"image bytes are not {fmt} (looks like {sniffed or 'unknown data'})", where)
     if fmt == "jpeg" and data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
         raise TritoolError("corrupt JPEG: truncated (no end-of-image marker)", where)
-    from PIL import Image
+    w = h = None
+    if fmt == "jpeg":
+        import simplejpeg
 
-    try:
-        # Only the sniffed format's plugin: Image.open would otherwise also try the others' signatures.
-        with Image.open(io.BytesIO(data), formats=[fmt.upper()]) as im:
-            w, h = im.size
-    except Exception as e:  # Pillow raises several types for corrupt headers
-        raise TritoolError(f"corrupt {fmt} header ({e})", where) from None
+        try:  # libjpeg-turbo's header parse: ~2 us against Pillow's ~29 us (pure Python) per image
+            h, w, _, _ = simplejpeg.decode_jpeg_header(data)
+        except ValueError:  # it also refuses some valid headers (unusual subsampling): Pillow decides
+            pass
+    if w is None:
+        from PIL import Image
+
+        try:
+            # Only the sniffed format's plugin: Image.open would otherwise also try the others' signatures.
+            with Image.open(io.BytesIO(data), formats=[fmt.upper()]) as im:
+                w, h = im.size
+        except Exception as e:  # Pillow raises several types for corrupt headers
+            raise TritoolError(f"corrupt {fmt} header ({e})", where) from None
     if (width is not None and w != width) or (height is not None and h != height):
         raise TritoolError(f"image is {w}x{h}, calibration says {width}x{height}", where)
     return w, h
