@@ -4,6 +4,7 @@ pose checks (batched) word each problem as before, shard sha256 as a re-read of 
 import json
 
 import numpy as np
+import pytest
 
 from tests.data.fixtures import FakeSource
 from tests.data.io_frames import make_frames
@@ -22,9 +23,17 @@ def test_part_records_and_manifest_are_plain_json(tmp_path):
         assert p.read_text() == json.dumps(rec) + "\n" and rec["shards"]
 
 
-def test_shard_sha256_matches_the_file(tmp_path):
-    w = ShardWriter(tmp_path, "u", max_bytes=3000)
-    for f in make_frames(6):
+@pytest.mark.parametrize("image_bytes", [None, 300_001], ids=["small-batches", "mapped-windows"])
+def test_shard_sha256_matches_the_file(tmp_path, image_bytes):
+    """The writer hashes each batch as it lands (small ones read back, 256 kB and more through a mapped
+    window starting at an unaligned offset); the digest must be the whole file's."""
+    frames = make_frames(6)
+    if image_bytes:
+        rng = np.random.default_rng(0)
+        for f in frames:
+            f.cameras[0].image_bytes = rng.integers(0, 256, image_bytes, dtype=np.uint8).tobytes()
+    w = ShardWriter(tmp_path, "u", max_bytes=3000 if image_bytes is None else 700_000)
+    for f in frames:
         w.write(f)
     shards = w.close()
     assert len(shards) > 1

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import mmap
 import os
 import re
 import sys
@@ -50,9 +51,11 @@ def safe_name(unit: str) -> str:
 
 
 class _ReadBackSha256:
-    """sha256 of a file as it grows, read back (from the page cache) through one reused buffer: memory stays
-    at `chunk` whatever the file size (an mmap of the whole shard would be as fast but counts every page in
-    the process's RSS: 331 MB peak instead of ~140 MB on a 199 MB MCAP log, benchmarks/mcap_ingest.py)."""
+    """sha256 of a file as it grows, read back from the page cache: each newly written stretch of 256 kB or
+    more through a window mapped over it (no copy) and unmapped at once, smaller ones and whole files
+    through one reused buffer. Memory stays at one window or `chunk` whatever the file size (an mmap of the
+    whole shard counts every page in the process's RSS: 331 MB peak instead of ~140 MB on a 199 MB MCAP
+    log, benchmarks/mcap_ingest.py)."""
 
     def __init__(self, path: Path, chunk: int = 1 << 20):
         self.file = open(path, "rb", buffering=0)
@@ -62,6 +65,15 @@ class _ReadBackSha256:
 
     def update_to(self, end: int | None = None) -> None:
         """Hash the bytes from where the last call stopped up to offset `end` (None: the end of the file)."""
+        pos = self.file.tell()
+        if end is not None and end - pos >= 1 << 18:
+            # A window mapped over the page cache (no copy), unmapped at once: RSS stays at one window.
+            start = pos - pos % mmap.ALLOCATIONGRANULARITY
+            with mmap.mmap(self.file.fileno(), end - start, access=mmap.ACCESS_READ, offset=start) as m, \
+                    memoryview(m) as view:
+                self.hash.update(view[pos - start:])
+            self.file.seek(end)
+            return
         while end is None or self.file.tell() < end:
             want = len(self._buf) if end is None else min(len(self._buf), end - self.file.tell())
             n = self.file.readinto(self._view[:want])
