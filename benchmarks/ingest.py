@@ -2,8 +2,9 @@
 
     python benchmarks/ingest.py [--copies 8] [--out result.json] [--quick]
 
-Builds a larger nuScenes layout by writing the bundled synthetic scenes `--copies` times under new scene
-names, and as many MCAP files (Foxglove protobuf). For each layout and for 1 and 2 workers it reports MB/s
+Builds a larger nuScenes layout by writing the bundled synthetic scenes (or `--real` ones) `--copies` times
+under new scene names, every copy's images shifted and re-encoded (`_distinct`), and the same frames as MCAP
+files (Foxglove protobuf, zstd chunks). For each layout and for 1 and 2 workers it reports MB/s
 of source image/log bytes for `tritool ingest` and for `cp -r` of the same files to the same disk (the
 physical limit: images pass through unchanged), and their ratio. Page cache is warmed before each timing
 so both read from memory; both timings end with `sync`, so both include getting the bytes to the disk
