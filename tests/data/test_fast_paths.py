@@ -142,3 +142,24 @@ def test_frame_with_another_camera_set_is_refused_or_skipped(tmp_path):
     assert m["totals"]["frames"] == 2 and len(m["skipped"]) == 1 and "CAM_LEFT" in m["skipped"][0]["reason"]
     ds = ShardSet(tmp_path / "skip")
     assert [[c.name for c in f.cameras] for f in ds.iter_frames()] == [["CAM_FRONT", "CAM_BACK"]] * 2
+
+
+def test_shard_sha256_without_mmap(tmp_path, monkeypatch):
+    """On a file system that cannot map files the writer reads each batch back instead: same digest."""
+    import mmap
+
+    import tritool.data.shards as shards
+
+    def no_mmap(*args, **kwargs):
+        raise OSError(19, "No such device")
+
+    monkeypatch.setattr(shards.mmap, "mmap", no_mmap)
+    frames = make_frames(3)
+    for f in frames:
+        f.cameras[0].image_bytes = bytes(range(256)) * 1200  # 307 kB: would be a mapped window
+    w = ShardWriter(tmp_path, "u")
+    for f in frames:
+        w.write(f)
+    (s,) = w.close()
+    monkeypatch.setattr(shards.mmap, "mmap", mmap.mmap)
+    assert s["sha256"] == sha256_file(tmp_path / s["file"])

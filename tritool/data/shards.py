@@ -62,18 +62,23 @@ class _ReadBackSha256:
         self.hash = hashlib.sha256()
         self._buf = bytearray(chunk)
         self._view = memoryview(self._buf)
+        self._map = True
 
     def update_to(self, end: int | None = None) -> None:
         """Hash the bytes from where the last call stopped up to offset `end` (None: the end of the file)."""
         pos = self.file.tell()
-        if end is not None and end - pos >= 1 << 18:
+        if end is not None and end - pos >= 1 << 18 and self._map:
             # A window mapped over the page cache (no copy), unmapped at once: RSS stays at one window.
             start = pos - pos % mmap.ALLOCATIONGRANULARITY
-            with mmap.mmap(self.file.fileno(), end - start, access=mmap.ACCESS_READ, offset=start) as m, \
-                    memoryview(m) as view:
-                self.hash.update(view[pos - start:])
-            self.file.seek(end)
-            return
+            try:
+                window = mmap.mmap(self.file.fileno(), end - start, access=mmap.ACCESS_READ, offset=start)
+            except OSError:  # a file system without mmap: read it back instead, from here on
+                self._map = False
+            else:
+                with window, memoryview(window) as view:
+                    self.hash.update(view[pos - start:])
+                self.file.seek(end)
+                return
         while end is None or self.file.tell() < end:
             want = len(self._buf) if end is None else min(len(self._buf), end - self.file.tell())
             n = self.file.readinto(self._view[:want])
