@@ -8,9 +8,10 @@ Layout of a shards directory:
 A unit is the piece of work an adapter can redo on its own (a scene, a log file). A rerun skips every
 unit whose part record exists and whose shards still match their sha256; shards of a unit without a
 part record are overwritten (deterministic names), so a killed ingest never leaves duplicates.
-Durability: shards and part records are fsynced together (`sync_files`) before the manifest is written
-(and the manifest itself is), not one unit at a time; a part record that outlives a crash without its
-shards fails the sha256 check and its unit is redone.
+Durability: each shard is fsynced by its writer's thread once renamed, without the unit waiting for it;
+all shards and part records are fsynced together (`sync_files`, cheap by then) before the manifest is
+written (and the manifest itself is). A part record that outlives a crash without its shards fails the
+sha256 check and its unit is redone.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import math
 import mmap
 import os
 import re
-import sys
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -99,19 +99,6 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hash.hexdigest()
 
 
-_START_WRITEBACK = hasattr(os, "posix_fadvise") and sys.platform.startswith("linux")
-
-
-def _start_writeback(fd: int) -> None:
-    """On Linux, start writing a finished file to disk without waiting, so the disk works while the next
-    shards are made (ingest fsyncs everything before the manifest, which then only waits for the last ones)."""
-    if _START_WRITEBACK:
-        try:  # POSIX_FADV_DONTNEED on dirty pages starts their writeback (clean ones leave the cache)
-            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-        except OSError:
-            pass
-
-
 def _mat(a, n: int) -> list[float]:
     a = np.asarray(a, dtype=np.float64).reshape(-1)
     if a.size != n:
@@ -182,10 +169,10 @@ class ShardWriter:
 
     Frames by default; token export passes its own schema and row function. Rows become record batches in
     the calling thread; one background thread writes them, keeps the shard's sha256 up to date (reading each
-    batch back from the page cache) and finishes the shard. Arrow's writes and hashlib run without the GIL,
-    so the disk copy and the hash overlap the adapter's Python instead of following it. At most
-    `max_pending` batches wait for that thread, so memory stays bounded; its errors surface in the next
-    write() or close()."""
+    batch back from the page cache), finishes the shard and, once it is renamed, fsyncs it while the caller
+    goes on. Arrow's writes, hashlib and fsync run without the GIL, so the disk copy, the hash and the flush
+    overlap the adapter's Python instead of following it. At most `max_pending` batches wait for that
+    thread, so memory stays bounded; its errors surface in the next write() or close()."""
 
     def __init__(self, out_dir: Path, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES,
                  schema: pa.Schema = FRAME_SCHEMA, to_row=frame_to_row, max_pending: int = 2):
@@ -299,7 +286,6 @@ def _finish_shard(writer, sink, hash: _ReadBackSha256) -> None:
     writer.close()  # the footer
     sink.close()
     hash.update_to()
-    _start_writeback(hash.file.fileno())
     hash.close()
 
 
