@@ -11,6 +11,7 @@ from tritool.cli.app import app
 from tritool.data.ingest import IngestOptions, ingest, merge_manifests
 from tritool.data.schema import FRAME_SCHEMA, schema_as_json
 from tritool.data.shards import ShardSet, ShardWriter, assign_splits, frame_to_row, row_to_frame
+from tritool.data.sources import open_source
 from tritool.errors import TritoolError
 
 
@@ -130,3 +131,36 @@ def test_facing_bins():
 
     assert [facing(np.array([np.cos(np.radians(a)), np.sin(np.radians(a)), 0])) for a in (0, 55, 79, 89.2, -90.1, 101, 180)] \
         == ["front", "front", "front", "side", "side", "rear", "rear"]
+
+
+def test_sigkilled_ingest_leaves_no_half_files_and_resumes(tmp_path, repo_root):
+    """`kill -9` in the middle of an ingest (shard writer threads busy, no cleanup code runs): what is on
+    disk is finished units' shards and part records plus temp files; the rerun removes the temp files, skips
+    the finished units, and ends with exactly the shards of an uninterrupted run."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    src = repo_root / "sample_data" / "nuscenes"
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "tritool", "ingest", str(src), "--out", str(out), "--format", "nuscenes"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if len(list((out / "parts").glob("*.json"))) >= 2:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL  # 10 more scenes to go: it cannot have finished in 2 ms
+    assert not (out / "manifest.json").exists()
+    assert 2 <= len(list((out / "parts").glob("*.json"))) < 12
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    clean = tmp_path / "clean"
+    ingest(open_source(src, "nuscenes"), clean, IngestOptions(command="t"))
+    names = lambda d: sorted(p.name for p in d.iterdir() if p.is_file())  # noqa: E731
+    assert names(out) == names(clean) and not list(out.glob(".*"))
+    assert json.loads((out / "manifest.json").read_text())["shards"] == \
+        json.loads((clean / "manifest.json").read_text())["shards"]
