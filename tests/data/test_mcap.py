@@ -233,3 +233,16 @@ def test_cli_style_options(tmp_path):
     assert len(bad) == 1 and "NOPE" in bad[0].reason
     with pytest.raises(Exception, match="unknown scene"):
         McapSource(tmp_path / "in", scenes="zzz").units()
+
+
+def test_manifest_reports_every_unit_with_workers_and_after_resume(tmp_path):
+    """The per-file statistics (images used/unpaired, dropped frames) reach the manifest through the part
+    records: also for files read by pool workers, and for files a rerun skipped."""
+    for k in range(3):
+        write_mcap(make_frames(2 + k), tmp_path / "in" / f"drive{k}.mcap", "protobuf")
+    m = ingest(open_source(tmp_path / "in", "mcap"), tmp_path / "out", IngestOptions(command="t", workers=2))
+    assert {u: r["frames"] for u, r in m["source"]["units"].items()} == \
+        {"drive0.mcap": 2, "drive1.mcap": 3, "drive2.mcap": 4}
+    (tmp_path / "out" / "manifest.json").unlink()
+    rerun = ingest(open_source(tmp_path / "in", "mcap"), tmp_path / "out", IngestOptions(command="t"))
+    assert rerun["source"]["units"] == m["source"]["units"]

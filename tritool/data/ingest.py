@@ -109,6 +109,9 @@ def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_s
         writer.abort()
         raise TritoolError(f"unit {unit.id} produced no frames", source.path)
     record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped}
+    report = source.unit_report(unit)
+    if report is not None:
+        record["source_report"] = report
     # Not fsynced one unit at a time: a part record whose shards did not reach the disk fails read_part's
     # size/sha256 check and the unit is redone; ingest() fsyncs all shards and parts before the manifest.
     write_part(out_dir, record, durable=False)
@@ -205,9 +208,13 @@ def ingest(
         raise TritoolError(f"no usable frames ({len(skipped)} skipped)", source.path)
     # Everything the manifest names reaches the disk before the manifest does.
     sync_files([out_dir / s["file"] for p in parts for s in p["shards"]] + [part_path(out_dir, u.id) for u in mine])
+    described = source.describe()
+    reports = {p["unit"]: p["source_report"] for p in parts if p.get("source_report") is not None}
+    if reports:  # from the part records: units read by other worker processes, or by an earlier run
+        described["units"] = reports
     manifest = build_manifest(
         parts,
-        source={**source.describe(), "part": f"{opts.part[0]}/{opts.part[1]}"},
+        source={**described, "part": f"{opts.part[0]}/{opts.part[1]}"},
         command=opts.command,
         val_fraction=opts.val_fraction,
         val_scenes=opts.val_scenes,

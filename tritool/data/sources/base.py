@@ -52,3 +52,9 @@ class Source:
     def describe(self) -> dict:
         """What goes in the manifest's `source` entry."""
         return {"format": self.format, "path": str(self.path)}
+
+    def unit_report(self, unit: Unit) -> dict | None:
+        """What the adapter counted while reading `unit` in this process (images used, dropped, unpaired;
+        ignored topics), or None. Ingest keeps it in the unit's part record, so the manifest reports every
+        unit whichever worker process read it, and also the units a rerun skipped."""
+        return None

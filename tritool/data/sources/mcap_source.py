@@ -48,8 +48,9 @@ image stamp are held (plus up to `tf_wait_s` while waiting for the transform to 
 readable summary (truncated, still being recorded) or without chunk indexes is read linearly in file order
 (the library's own fallback would sort the whole file in memory).
 
-describe()["units"][<file>] holds per-unit statistics (cameras and topics, images seen/used/unpaired/late,
-dropped frames, ignored topics, notes) for the units read in this process (not with --workers > 1).
+unit_report(unit) (and describe()["units"][<file>], for the units read in this process) holds per-unit
+statistics: cameras and topics, images seen/used/unpaired/late, dropped frames, ignored topics, notes. The
+manifest's source.units lists them for every unit, from the part records.
 
 One unit per MCAP file; scene = file stem (or `scene=` for a single file). Options:
   vehicle_frame="base_link", world_frame=None (auto), camera_map=None, calibration_topics=None,
@@ -546,6 +547,9 @@ class McapSource(Source):
         if self._stats:
             d["units"] = self._stats
         return d
+
+    def unit_report(self, unit: Unit) -> dict | None:
+        return self._stats.get(unit.id)
 
     def frames(self, unit: Unit) -> Iterator[Frame | BadRecord]:
         reader = _UnitReader(self, unit)
