@@ -56,3 +56,20 @@ def test_interpolation_halfway_yaw():
     T = se3.interpolate_T(T0, T1, 0.5)
     assert se3.yaw_of(T) == pytest.approx(math.pi / 4)
     np.testing.assert_allclose(T[:3, 3], [5, 0, 0])
+
+
+def test_transform_from_quaternion_and_translation_hand_case():
+    """T built in one go from a quaternion (either order, any scale: normalised) and a translation: 90 deg
+    yaw, origin at (1, 2, 3). The child's x axis is the parent's +y, so child (1, 0, 0) is parent (1, 3, 3)."""
+    c = math.sqrt(0.5)
+    T_expected = np.array([[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1.0]])
+    np.testing.assert_allclose(se3.T_from_quat_wxyz([c, 0, 0, c], [1, 2, 3]), T_expected, atol=1e-12)
+    np.testing.assert_allclose(se3.T_from_quat_xyzw([0, 0, c, c], (1, 2, 3)), T_expected, atol=1e-12)
+    np.testing.assert_allclose(se3.T_from_quat_wxyz(np.array([3.0, 0, 0, 3.0]), np.array([1.0, 2, 3])), T_expected,
+                               atol=1e-12)
+    np.testing.assert_allclose(se3.T_from_quat_wxyz([c, 0, 0, c], [1, 2, 3]) @ [1, 0, 0, 1], [1, 3, 3, 1],
+                               atol=1e-12)
+    with pytest.raises(ValueError, match="not a finite non-zero quaternion"):
+        se3.T_from_quat_xyzw([0, 0, float("nan"), 1], [0, 0, 0])
+    with pytest.raises(ValueError):
+        se3.T_from_quat_wxyz([1, 0, 0, 0], [1, 2])  # a translation needs three numbers
