@@ -246,3 +246,17 @@ def test_manifest_reports_every_unit_with_workers_and_after_resume(tmp_path):
     (tmp_path / "out" / "manifest.json").unlink()
     rerun = ingest(open_source(tmp_path / "in", "mcap"), tmp_path / "out", IngestOptions(command="t"))
     assert rerun["source"]["units"] == m["source"]["units"]
+
+
+def test_calibration_reuse_key_ignores_only_the_stamp():
+    """One validated calibration is reused while a camera's CameraCalibration repeats; any field that
+    `_calibration` reads (frame id, size, model, K, D) makes a new key, the stamp does not."""
+    from tritool.data.sources.mcap_source import _calibration_key
+
+    base = {"timestamp": {"sec": 1, "nsec": 0}, "frame_id": "cam_front", "width": 640, "height": 480,
+            "distortion_model": "plumb_bob", "K": [500.0, 0, 320, 0, 500, 240, 0, 0, 1], "D": [0.1, 0, 0, 0, 0]}
+    key = _calibration_key(base, "foxglove")
+    assert _calibration_key(dict(base, timestamp={"sec": 2, "nsec": 5}), "foxglove") == key
+    for field, value in [("frame_id", "cam_rear"), ("width", 641), ("height", 481), ("distortion_model", "none"),
+                         ("K", [501.0, 0, 320, 0, 500, 240, 0, 0, 1]), ("D", [0.2, 0, 0, 0, 0])]:
+        assert _calibration_key(dict(base, **{field: value}), "foxglove") != key, field
