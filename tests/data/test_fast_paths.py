@@ -92,10 +92,10 @@ def test_everything_fsynced_before_the_manifest(tmp_path, monkeypatch):
 
 def test_background_write_error_surfaces_and_abort_leaves_nothing(tmp_path, monkeypatch):
     """A failure in the shard writer's thread (disk full, say) is raised in the caller, by the next
-    write() or by close(), and abort() then removes every shard of the unit, renamed or not."""
-    import pytest
-
+    write() or by close(), as one line naming the shard; abort() then removes every shard of the unit,
+    renamed or not."""
     import tritool.data.shards as shards
+    from tritool.errors import TritoolError
 
     real = shards._write_batch
     calls = []
@@ -108,7 +108,7 @@ def test_background_write_error_surfaces_and_abort_leaves_nothing(tmp_path, monk
 
     monkeypatch.setattr(shards, "_write_batch", failing)
     w = ShardWriter(tmp_path, "u", max_bytes=3000, max_pending=1)
-    with pytest.raises(OSError, match="No space left"):
+    with pytest.raises(TritoolError, match=r"u-0000\d\.arrow: cannot write \(No space left on device\)$"):
         for f in make_frames(8):
             w.write(f)
         w.close()
@@ -163,3 +163,20 @@ def test_shard_sha256_without_mmap(tmp_path, monkeypatch):
     (s,) = w.close()
     monkeypatch.setattr(shards.mmap, "mmap", mmap.mmap)
     assert s["sha256"] == sha256_file(tmp_path / s["file"])
+
+
+def test_failing_fsync_before_the_manifest_is_one_line_and_no_manifest(tmp_path, monkeypatch):
+    import tritool.data.shards as shards
+    from tritool.errors import TritoolError
+
+    real = shards._fsync_path
+
+    def failing(path):
+        if path.suffix == ".arrow":
+            raise OSError(5, "Input/output error")
+        real(path)
+
+    monkeypatch.setattr(shards, "_fsync_path", failing)
+    with pytest.raises(TritoolError, match=r"\.arrow: cannot write \(Input/output error\)$"):
+        ingest(FakeSource(n=2), tmp_path, IngestOptions(command="t"))
+    assert not (tmp_path / "manifest.json").exists()

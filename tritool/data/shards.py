@@ -186,7 +186,7 @@ class ShardWriter:
         self._index = 0
         self._sink = self._writer = self._ctx = self._tmp = self._hash = None
         self._io: ThreadPoolExecutor | None = None
-        self._pending: deque[Future] = deque()
+        self._pending: deque[tuple[Future, Path]] = deque()  # (background write, its shard)
         self._rows = 0
         self._bytes = 0
         self._scenes: list[str] = []
@@ -218,15 +218,15 @@ class ShardWriter:
             self._close_current()
 
     def _submit(self, fn, *args) -> None:
-        self._pending.append(self._io.submit(fn, *args))
+        self._pending.append((self._io.submit(fn, *args), self._path))
         while len(self._pending) > self.max_pending:
-            self._pending.popleft().result()
+            _result(*self._pending.popleft())
 
     def _drain(self, raise_errors: bool = True) -> None:
         while self._pending:
-            fut = self._pending.popleft()
+            fut, path = self._pending.popleft()
             if raise_errors:
-                fut.result()
+                _result(fut, path)
             else:
                 fut.exception()  # waits; the error that is being handled already says what went wrong
 
@@ -276,17 +276,26 @@ class ShardWriter:
             self._io = None
 
 
-def _write_batch(writer, sink, hash: _ReadBackSha256, batch: pa.RecordBatch) -> None:
+def _result(fut: Future, path: Path) -> None:
+    """A background write's or fsync's outcome; a failing disk (full, read-only, gone) becomes one line
+    naming the file."""
+    try:
+        fut.result()
+    except OSError as e:
+        raise TritoolError(f"cannot write ({e.strerror or e})", path) from None
+
+
+def _write_batch(writer, sink, digest: _ReadBackSha256, batch: pa.RecordBatch) -> None:
     """ShardWriter's background thread: append one batch and hash what it added."""
     writer.write_batch(batch)
-    hash.update_to(sink.tell())
+    digest.update_to(sink.tell())
 
 
-def _finish_shard(writer, sink, hash: _ReadBackSha256) -> None:
+def _finish_shard(writer, sink, digest: _ReadBackSha256) -> None:
     writer.close()  # the footer
     sink.close()
-    hash.update_to()
-    hash.close()
+    digest.update_to()
+    digest.close()
 
 
 # ---------------------------------------------------------------------------------------------- parts
@@ -333,7 +342,8 @@ def sync_files(paths: list[Path]) -> None:
 
     paths = [Path(p) for p in paths]
     with ThreadPoolExecutor(max_workers=8) as pool:
-        list(pool.map(_fsync_path, paths))
+        for path, fut in [(p, pool.submit(_fsync_path, p)) for p in paths]:
+            _result(fut, path)
     for d in sorted({p.parent for p in paths}):
         try:
             _fsync_path(d)
