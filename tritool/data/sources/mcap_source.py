@@ -1,6 +1,7 @@
 """MCAP logs (Foxglove protobuf / JSON schemas, ROS 2 CDR messages) -> multi-camera frames.
 
-Read with the `mcap` library (`make_reader(f).iter_messages(topics=...)`, chunk CRCs checked) and its
+Read with the `mcap` library's summary and records (indexed files: chunk by chunk in log-time order through
+`mcap_read.iter_indexed`, chunk CRCs checked; files without a summary: its `NonSeekingReader`) and its
 decoders (`mcap_protobuf.decoder.DecoderFactory`, `mcap_ros2.decoder.DecoderFactory`; JSON via `json`).
 Only the camera, calibration and TF topics are decoded; every other topic is skipped undecoded.
 
@@ -77,6 +78,7 @@ import numpy as np
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import check_encoded, sniff_format
 from tritool.data.sources.base import BadRecord, Source, Unit
+from tritool.data.sources.mcap_read import iter_indexed
 from tritool.data.sources.tf_tree import TfLookupError, TfTree, transform_from_xyzw
 from tritool.errors import TritoolError
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM
@@ -142,6 +144,10 @@ def _as_float(value, what: str) -> float:
 
 
 # ------------------------------------------------------------------------------- message accessors
+
+
+def _json_message(data) -> dict:
+    return json.loads(bytes(data))  # message data is a memoryview into its chunk (mcap_read)
 
 
 def _get(obj, name: str, default=None):
@@ -682,7 +688,7 @@ class _UnitReader:
                 if not wanted:
                     yield from self._finish(corrupt=False)
                     return
-                messages = reader.iter_messages(topics=wanted, log_time_order=True)
+                messages = iter_indexed(f, summary, topics=wanted, validate_crcs=True)
             else:
                 f.seek(0)
                 # Linear pass in file order (no index, so no log-time merge): never loads the whole file.
@@ -746,12 +752,16 @@ class _UnitReader:
             from mcap_ros2.decoder import DecoderFactory as Ros2Factory
 
             self._factories = (PbFactory(), Ros2Factory())
-        for fac in self._factories:
-            with contextlib.redirect_stderr(io.StringIO()):  # the ROS 2 msg parser prints its errors
-                dec = fac.decoder_for(channel.message_encoding, schema)
-            if dec is not None:
-                return dec
-        return None
+        pb, ros2 = self._factories
+        dec = pb.decoder_for(channel.message_encoding, schema)  # protobuf parses a memoryview as it is
+        if dec is not None:
+            return dec
+        with contextlib.redirect_stderr(io.StringIO()):  # the ROS 2 msg parser prints its errors
+            dec = ros2.decoder_for(channel.message_encoding, schema)
+        if dec is None:
+            return None
+        # The CDR reader wants bytes; message data is a memoryview into its chunk (mcap_read).
+        return lambda data: dec(bytes(data))
 
     def _register(self, channel, schema) -> Iterator[BadRecord]:
         name = schema.name if schema is not None else ""
@@ -795,7 +805,7 @@ class _UnitReader:
         if not info.problem:
             if enc == "json" and info.family == "foxglove":
                 info.json = True
-                info.decoder = json.loads
+                info.decoder = _json_message
             elif (info.family == "foxglove" and enc == "protobuf") or (info.family == "ros2" and enc == "cdr"):
                 try:
                     info.decoder = self._decoder_for(channel, schema)
