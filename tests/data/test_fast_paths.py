@@ -66,6 +66,25 @@ def test_pose_checks_word_each_problem_in_frame_order():
     assert pose_problems([], []) == [] and pose_problems([np.eye(4)], ["x"]) == [None]
 
 
+def test_intrinsics_checks_word_each_problem():
+    f = make_frames(1)[0]
+    a, b, c = f.cameras[:3]
+    a.K = np.array([[-5.0, 0, 8], [0, 10, 6], [0, 0, 1]])
+    a.distortion = np.array([0.1, np.inf, 0, 0, 0])
+    b.K = np.eye(3)
+    b.K[1, 2] = np.nan
+    b.distortion_model = "fisheye42"
+    c.K = np.eye(4)
+    wa, wb, wc = (f"camera {x.name}" + (f" ({x.source_ref})" if x.source_ref else "") for x in (a, b, c))
+    assert frame_problems(f) == [
+        f"{wa} focal lengths must be positive (fx=-5.0, fy=10.0)",
+        f"{wa} distortion has NaN/inf",
+        f"{wb} K is not a finite 3x3 matrix",
+        f"{wb} unknown distortion model 'fisheye42'",
+        f"{wc} K is not a finite 3x3 matrix",
+    ]
+
+
 def test_nuscenes_frames_do_not_share_calibration_arrays(repo_root):
     from tritool.data.sources import open_source
 

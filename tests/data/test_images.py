@@ -37,6 +37,11 @@ def test_pillow_decides_when_libjpeg_turbo_refuses_a_header(monkeypatch):
 def test_truncated_and_mislabelled_images():
     with pytest.raises(TritoolError, match="truncated"):
         check_encoded(_jpeg()[:-40], "jpeg", "cam")
+    # zero padding after the end-of-image marker (some encoders pad to a block size) is accepted
+    assert check_encoded(_jpeg() + bytes(64), "jpeg", "cam") == (24, 16)
+    assert check_encoded(memoryview(_jpeg()), "jpeg", "cam") == (24, 16)
+    with pytest.raises(TritoolError, match="truncated"):
+        check_encoded(_jpeg()[:-40] + bytes(64), "jpeg", "cam")
     with pytest.raises(TritoolError, match="not png"):
         check_encoded(_jpeg(), "png", "cam")
     with pytest.raises(TritoolError, match="empty image"):

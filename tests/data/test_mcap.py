@@ -260,3 +260,17 @@ def test_calibration_reuse_key_ignores_only_the_stamp():
     for field, value in [("frame_id", "cam_rear"), ("width", 641), ("height", 481), ("distortion_model", "none"),
                          ("K", [501.0, 0, 320, 0, 500, 240, 0, 0, 1]), ("D", [0.2, 0, 0, 0, 0])]:
         assert _calibration_key(dict(base, **{field: value}), "foxglove") != key, field
+
+
+def test_stamp_fields_of_every_encoding():
+    from types import SimpleNamespace
+
+    from google.protobuf.timestamp_pb2 import Timestamp
+
+    from tritool.data.sources.mcap_source import _stamp_ns
+
+    assert _stamp_ns(Timestamp(seconds=1_700_000_000, nanos=250)) == 1_700_000_000_000_000_250
+    assert _stamp_ns(SimpleNamespace(sec=3, nanosec=7)) == 3_000_000_007  # ROS 2 builtin_interfaces/Time
+    assert _stamp_ns({"sec": 3, "nsec": 7}) == 3_000_000_007  # Foxglove JSON
+    assert _stamp_ns({"sec": 3}) == 3_000_000_000  # nanoseconds left out
+    assert _stamp_ns(None) == 0

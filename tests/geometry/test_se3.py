@@ -50,6 +50,19 @@ def test_rigidity_checks():
         se3.quat_wxyz_to_R([0, 0, 0, 0])
 
 
+def test_rotation_error_hand_cases():
+    yaw90 = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    assert se3.rotation_error(yaw90) == 0.0
+    # a mirror is orthonormal but has det -1: error |det - 1| = 2
+    assert se3.rotation_error(np.diag([1.0, 1, -1])) == pytest.approx(2.0)
+    # 1.1 I: R^T R - I = 0.21 on the diagonal, det - 1 = 0.331
+    assert se3.rotation_error(1.1 * np.eye(3)) == pytest.approx(0.331)
+    skew = np.eye(3)
+    skew[0, 1] = 0.01  # R^T R - I: 0.01 off the diagonal, 1e-4 at (1, 1); det stays 1
+    batch = se3.rotation_error(np.stack([yaw90, np.diag([1.0, 1, -1]), skew]))
+    assert batch.shape == (3,) and batch == pytest.approx([0.0, 2.0, 0.01])
+
+
 def test_interpolation_halfway_yaw():
     T0 = np.eye(4)
     T1 = se3.make_T(se3.quat_wxyz_to_R([math.sqrt(0.5), 0, 0, math.sqrt(0.5)]), [10, 0, 0])

@@ -34,7 +34,8 @@ def check_encoded(data: bytes, fmt: str, where: str, width: int | None = None, h
     sniffed = sniff_format(data)
     if sniffed != fmt:
         raise TritoolError(f"image bytes are not {fmt} (looks like {sniffed or 'unknown data'})", where)
-    if fmt == "jpeg" and data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
+    # data[-2:] first: rstrip copies the whole image, and only padded JPEGs need it
+    if fmt == "jpeg" and data[-2:] != b"\xff\xd9" and bytes(data).rstrip(b"\x00")[-2:] != b"\xff\xd9":
         raise TritoolError("corrupt JPEG: truncated (no end-of-image marker)", where)
     w = h = None
     if fmt == "jpeg":

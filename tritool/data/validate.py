@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tritool.data.frame import DISTORTION_MODELS, Frame
@@ -29,7 +31,7 @@ def pose_problems(poses: list, whats: list[str]) -> list[str | None]:
         return out
     A = np.stack(mats)
     finite = np.isfinite(A).all(axis=(1, 2))
-    err = rotation_error(np.where(finite[:, None, None], A, 0.0)[:, :3, :3])
+    err = rotation_error((A if finite.all() else np.where(finite[:, None, None], A, 0.0))[:, :3, :3])
     last = np.abs(A[:, 3] - _LAST_ROW).max(axis=1)
     for j, i in enumerate(rows):
         if not finite[j]:
@@ -62,16 +64,18 @@ def frame_problems(frame: Frame, full_decode: bool = False) -> list[str]:
         out.append(f"duplicate camera names {names}")
     for k, (c, where) in enumerate(zip(frame.cameras, wheres)):
         out.extend(by_camera.get(k, []))
+        # Small arrays are checked as Python floats: a numpy reduction costs more than the 9 values.
         K = np.asarray(c.K, dtype=np.float64)
-        if K.shape != (3, 3) or not np.isfinite(K).all():
+        k = K.reshape(-1).tolist()
+        if K.shape != (3, 3) or not all(map(math.isfinite, k)):
             out.append(f"{where} K is not a finite 3x3 matrix")
-        elif K[0, 0] <= 0 or K[1, 1] <= 0:
-            out.append(f"{where} focal lengths must be positive (fx={K[0, 0]}, fy={K[1, 1]})")
+        elif k[0] <= 0 or k[4] <= 0:
+            out.append(f"{where} focal lengths must be positive (fx={k[0]}, fy={k[4]})")
         if c.width <= 0 or c.height <= 0:
             out.append(f"{where} has size {c.width}x{c.height}")
         if c.distortion_model not in DISTORTION_MODELS:
             out.append(f"{where} unknown distortion model {c.distortion_model!r}")
-        if not np.isfinite(np.asarray(c.distortion, dtype=np.float64)).all():
+        if not all(map(math.isfinite, np.asarray(c.distortion, dtype=np.float64).reshape(-1).tolist())):
             out.append(f"{where} distortion has NaN/inf")
         try:
             if full_decode:

@@ -11,14 +11,21 @@ import math
 import numpy as np
 
 
+def _floats(v, n: int) -> list[float]:
+    """n values of a list, tuple or array as Python floats (lists and tuples without a trip through numpy)."""
+    out = list(map(float, v)) if isinstance(v, (list, tuple)) else np.asarray(v, dtype=np.float64).reshape(-1).tolist()
+    if len(out) != n:
+        raise ValueError(f"expected {n} values, got {len(out)}")
+    return out
+
+
 def _rotation_rows(q_wxyz) -> tuple[tuple[float, float, float], ...]:
     """The rows of the rotation of a quaternion (w, x, y, z), normalised here, as Python floats: numpy
     scalar arithmetic would cost ~4x more in the one-quaternion-at-a-time calls of log adapters."""
-    q = np.asarray(q_wxyz, dtype=np.float64)
-    w, x, y, z = q.tolist()
+    w, x, y, z = _floats(q_wxyz, 4)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-12:
-        raise ValueError(f"quaternion {q.tolist()} is not a finite non-zero quaternion")
+        raise ValueError(f"quaternion {[w, x, y, z]} is not a finite non-zero quaternion")
     w, x, y, z = w / n, x / n, y / n, z / n
     return (
         (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
@@ -34,8 +41,8 @@ def quat_wxyz_to_R(q_wxyz) -> np.ndarray:
 
 def quat_xyzw_to_R(q_xyzw) -> np.ndarray:
     """Unit quaternion (x, y, z, w) -> rotation matrix (3, 3)."""
-    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64).tolist()
-    return quat_wxyz_to_R([w, x, y, z])
+    x, y, z, w = _floats(q_xyzw, 4)
+    return quat_wxyz_to_R((w, x, y, z))
 
 
 def R_to_quat_wxyz(R) -> np.ndarray:
@@ -74,13 +81,13 @@ def make_T(R, t) -> np.ndarray:
 
 def T_from_quat_wxyz(q_wxyz, t) -> np.ndarray:
     """Quaternion (w, x, y, z) and translation (3,) -> T (4, 4), built in one go (see _rotation_rows)."""
-    (r0, r1, r2), (tx, ty, tz) = _rotation_rows(q_wxyz), np.asarray(t, dtype=np.float64).tolist()
-    return np.array([(*r0, tx), (*r1, ty), (*r2, tz), (0.0, 0.0, 0.0, 1.0)])
+    (r0, r1, r2), (tx, ty, tz) = _rotation_rows(q_wxyz), _floats(t, 3)
+    return np.array((*r0, tx, *r1, ty, *r2, tz, 0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
 
 
 def T_from_quat_xyzw(q_xyzw, t) -> np.ndarray:
-    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64).tolist()
-    return T_from_quat_wxyz([w, x, y, z], t)
+    x, y, z, w = _floats(q_xyzw, 4)
+    return T_from_quat_wxyz((w, x, y, z), t)
 
 
 def invert_T(T) -> np.ndarray:
@@ -107,9 +114,8 @@ _I3 = np.eye(3)
 def rotation_error(R):
     """max |R^T R - I| and |det R - 1|: 0 for a proper rotation. R (3, 3) -> float; (..., 3, 3) -> (...)."""
     R = np.asarray(R, dtype=np.float64)
-    # det as a triple product of the rows: cheaper than np.linalg.det on a hot path
-    det = np.einsum("...i,...i->...", R[..., 0, :], np.cross(R[..., 1, :], R[..., 2, :]))
-    err = np.maximum(np.abs(np.swapaxes(R, -1, -2) @ R - _I3).max(axis=(-2, -1)), np.abs(det - 1.0))
+    # np.linalg.det, not a triple product with np.cross: 4 us against 21 us for ingest's ~13 poses a frame
+    err = np.maximum(np.abs(np.swapaxes(R, -1, -2) @ R - _I3).max(axis=(-2, -1)), np.abs(np.linalg.det(R) - 1.0))
     return float(err) if err.ndim == 0 else err
 
 

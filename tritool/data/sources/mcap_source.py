@@ -167,10 +167,22 @@ def _has(obj, name: str) -> bool:
     return getattr(obj, name, None) is not None
 
 
+# (seconds, nanoseconds) field names: Foxglove protobuf Timestamp, ROS 2 Time, Foxglove JSON
+_STAMP_FIELDS = (("seconds", "nanos"), ("sec", "nanosec"), ("sec", "nsec"))
+
+
 def _stamp_ns(t) -> int:
     """Foxglove protobuf Timestamp (seconds, nanos), Foxglove JSON {sec, nsec}, ROS 2 Time (sec, nanosec)."""
     if t is None:
         return 0
+    # The first pair present in full; a failed getattr on a protobuf message costs ~1 us, and each image
+    # and transform has a stamp.
+    for sec_name, nsec_name in _STAMP_FIELDS:
+        sec = _get(t, sec_name, None)
+        if sec is not None:
+            nsec = _get(t, nsec_name, None)
+            if nsec is not None:
+                return int(sec) * 1_000_000_000 + int(nsec)
     sec = _get(t, "sec", None)
     if sec is None:
         sec = _get(t, "seconds", 0)
