@@ -23,16 +23,18 @@ def test_part_records_and_manifest_are_plain_json(tmp_path):
         assert p.read_text() == json.dumps(rec) + "\n" and rec["shards"]
 
 
-@pytest.mark.parametrize("image_bytes", [None, 300_001], ids=["small-batches", "mapped-windows"])
-def test_shard_sha256_matches_the_file(tmp_path, image_bytes):
-    """The writer hashes each batch as it lands (small ones read back, 256 kB and more through a mapped
-    window starting at an unaligned offset); the digest must be the whole file's."""
+@pytest.mark.parametrize("image_bytes, max_bytes", [(None, 3000), (300_001, 700_000), (1_500_001, 5_000_000)],
+                         ids=["small-batches", "mapped-windows", "hash-stride"])
+def test_shard_sha256_matches_the_file(tmp_path, image_bytes, max_bytes):
+    """The writer hashes what it wrote every HASH_STRIDE (4 MB) and at the end of each shard: stretches
+    under 256 kB read back, longer ones through a window mapped from an unaligned offset. The digest must
+    be the whole file's."""
     frames = make_frames(6)
     if image_bytes:
         rng = np.random.default_rng(0)
         for f in frames:
             f.cameras[0].image_bytes = rng.integers(0, 256, image_bytes, dtype=np.uint8).tobytes()
-    w = ShardWriter(tmp_path, "u", max_bytes=3000 if image_bytes is None else 700_000)
+    w = ShardWriter(tmp_path, "u", max_bytes=max_bytes)
     for f in frames:
         w.write(f)
     shards = w.close()
@@ -126,7 +128,7 @@ def test_background_write_error_surfaces_and_abort_leaves_nothing(tmp_path, monk
         real(writer, sink, hash, batch)
 
     monkeypatch.setattr(shards, "_write_batch", failing)
-    w = ShardWriter(tmp_path, "u", max_bytes=3000, max_pending=1)
+    w = ShardWriter(tmp_path, "u", max_bytes=3000, max_pending_bytes=0)
     with pytest.raises(TritoolError, match=r"u-0000\d\.arrow: cannot write \(No space left on device\)$"):
         for f in make_frames(8):
             w.write(f)

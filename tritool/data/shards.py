@@ -171,22 +171,24 @@ class ShardWriter:
     the calling thread; one background thread writes them, keeps the shard's sha256 up to date (reading each
     batch back from the page cache), finishes the shard and, once it is renamed, fsyncs it while the caller
     goes on. Arrow's writes, hashlib and fsync run without the GIL, so the disk copy, the hash and the flush
-    overlap the adapter's Python instead of following it. At most `max_pending` batches wait for that
-    thread, so memory stays bounded; its errors surface in the next write() or close()."""
+    overlap the adapter's Python instead of following it. Batches wait for that thread while they hold
+    more than `max_pending_bytes`, so memory stays bounded; its errors surface in the next write() or
+    close()."""
 
     def __init__(self, out_dir: Path, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES,
-                 schema: pa.Schema = FRAME_SCHEMA, to_row=frame_to_row, max_pending: int = 2):
+                 schema: pa.Schema = FRAME_SCHEMA, to_row=frame_to_row, max_pending_bytes: int = 8 << 20):
         self.out_dir = Path(out_dir)
         self.schema = schema
         self.to_row = to_row
         self.stem = safe_name(unit)
         self.max_bytes = max_bytes
-        self.max_pending = max_pending
+        self.max_pending_bytes = max_pending_bytes
         self.shards: list[dict] = []
         self._index = 0
         self._sink = self._writer = self._ctx = self._tmp = self._hash = None
         self._io: ThreadPoolExecutor | None = None
-        self._pending: deque[tuple[Future, Path]] = deque()  # (background write, its shard)
+        self._pending: deque[tuple[Future, Path, int]] = deque()  # (background write, its shard, its bytes)
+        self._pending_bytes = 0
         self._rows = 0
         self._bytes = 0
         self._scenes: list[str] = []
@@ -208,7 +210,7 @@ class ShardWriter:
         if self._writer is None:
             self._open()
         batch = pa.RecordBatch.from_pylist([self.to_row(frame)], schema=self.schema)
-        self._submit(_write_batch, self._writer, self._sink, self._hash, batch)
+        self._submit(_write_batch, self._writer, self._sink, self._hash, batch, nbytes=batch.nbytes)
         self._rows += 1
         self._bytes += batch.nbytes
         if not self._scenes or self._scenes[-1] != frame.scene:
@@ -217,14 +219,18 @@ class ShardWriter:
         if self._bytes >= self.max_bytes:
             self._close_current()
 
-    def _submit(self, fn, *args) -> None:
-        self._pending.append((self._io.submit(fn, *args), self._path))
-        while len(self._pending) > self.max_pending:
-            _result(*self._pending.popleft())
+    def _submit(self, fn, *args, nbytes: int = 0) -> None:
+        self._pending.append((self._io.submit(fn, *args), self._path, nbytes))
+        self._pending_bytes += nbytes
+        while self._pending and self._pending_bytes > self.max_pending_bytes:
+            fut, path, n = self._pending.popleft()
+            self._pending_bytes -= n
+            _result(fut, path)
 
     def _drain(self, raise_errors: bool = True) -> None:
         while self._pending:
-            fut, path = self._pending.popleft()
+            fut, path, n = self._pending.popleft()
+            self._pending_bytes -= n
             if raise_errors:
                 _result(fut, path)
             else:
@@ -285,16 +291,26 @@ def _result(fut: Future, path: Path) -> None:
         raise TritoolError(f"cannot write ({e.strerror or e})", path) from None
 
 
+# The writer's thread hashes what it wrote once 4 MB have gathered, not after every batch: each call into
+# hashlib or mmap hands the GIL back and forth, and every hand-back costs the calling thread a wake-up.
+# MCAP benchmark, 1 worker: 0.54 -> 0.50 s with 8 MB of batches allowed to wait (2 batches: 0.56 s; 8 and
+# 16 MB strides: 0.53 and 0.59 s, the last stretch of each shard then holds up close()).
+HASH_STRIDE = 4 << 20
+
+
 def _write_batch(writer, sink, digest: _ReadBackSha256, batch: pa.RecordBatch) -> None:
-    """ShardWriter's background thread: append one batch and hash what it added."""
+    """ShardWriter's background thread: append one batch; hash what was added once HASH_STRIDE gathered."""
     writer.write_batch(batch)
-    digest.update_to(sink.tell())
+    end = sink.tell()
+    if end - digest.file.tell() >= HASH_STRIDE:
+        digest.update_to(end)
 
 
 def _finish_shard(writer, sink, digest: _ReadBackSha256) -> None:
     writer.close()  # the footer
+    end = sink.tell()
     sink.close()
-    digest.update_to()
+    digest.update_to(end)
     digest.close()
 
 
