@@ -201,3 +201,69 @@ def test_failing_fsync_before_the_manifest_is_one_line_and_no_manifest(tmp_path,
     with pytest.raises(TritoolError, match=r"\.arrow: cannot write \(Input/output error\)$"):
         ingest(FakeSource(n=2), tmp_path, IngestOptions(command="t"))
     assert not (tmp_path / "manifest.json").exists()
+
+
+def test_unit_finishing_behind_the_next_one_fails_cleanly(tmp_path, monkeypatch):
+    """Units finish (last batches, footer, part record) in their writer's thread while the next unit is
+    read. A disk failure in that finish is one line naming the shard; the failing unit leaves no shard and
+    no part record, the unit already being read when it failed is finished properly, and a rerun redoes
+    only the failed unit."""
+    import tritool.data.shards as shards
+    from tritool.data.shards import read_part
+    from tritool.errors import TritoolError
+
+    real = shards._finish_shard
+
+    def failing(writer, sink, digest):
+        if "b-00000" in str(digest.file.name):
+            raise OSError(5, "Input/output error")
+        real(writer, sink, digest)
+
+    monkeypatch.setattr(shards, "_finish_shard", failing)
+    src = FakeSource(scenes=("a", "b", "c", "d"), n=2)
+    with pytest.raises(TritoolError, match=r"b-00000\.arrow: cannot write \(Input/output error\)$"):
+        ingest(src, tmp_path, IngestOptions(command="t"))
+    assert src.visited == ["a", "b", "c"]  # b failed while c was being read
+    assert read_part(tmp_path, "a") is not None and read_part(tmp_path, "c") is not None
+    assert read_part(tmp_path, "b") is None
+    assert sorted(p.name for p in tmp_path.glob("*.arrow")) == ["a-00000.arrow", "c-00000.arrow"]
+    assert not list(tmp_path.rglob("*.tmp")) and not (tmp_path / "manifest.json").exists()
+
+    monkeypatch.setattr(shards, "_finish_shard", real)
+    rerun = FakeSource(scenes=("a", "b", "c", "d"), n=2)
+    m = ingest(rerun, tmp_path, IngestOptions(command="t"))
+    assert rerun.visited == ["b", "d"]
+    assert [s["file"] for s in m["shards"]] == [f"{u}-00000.arrow" for u in "abcd"]
+
+
+def test_reading_error_waits_for_the_unit_behind(tmp_path):
+    """A unit that fails while reading raises at once, and the unit finishing behind it still ends with
+    its part record (a rerun skips it)."""
+    from tritool.data.shards import read_part
+    from tritool.errors import TritoolError
+
+    src = FakeSource(scenes=("a", "b"), n=2, fail_scene="b", fail_after=1, fail_with=lambda: TritoolError("bad frame"))
+    with pytest.raises(TritoolError, match="bad frame"):
+        ingest(src, tmp_path, IngestOptions(command="t"))
+    assert read_part(tmp_path, "a") is not None and read_part(tmp_path, "b") is None
+    assert sorted(p.name for p in tmp_path.glob("*.arrow")) == ["a-00000.arrow"]
+
+
+def test_close_then_runs_in_the_writer_thread_after_the_last_shard(tmp_path):
+    import threading
+
+    seen = {}
+
+    def then(shards):
+        seen["thread"] = threading.current_thread().name
+        seen["on_disk"] = [(tmp_path / s["file"]).stat().st_size == s["bytes"] for s in shards]
+        return len(shards)
+
+    w = ShardWriter(tmp_path, "u", max_bytes=3000)
+    for f in make_frames(5):
+        w.write(f)
+    assert w.rows == 5
+    assert w.close_then(then).result() > 1
+    assert seen["thread"].startswith("shard-writer") and all(seen["on_disk"])
+    # nothing written: then() runs at once, with no shards
+    assert ShardWriter(tmp_path, "empty").close_then(lambda shards: shards).result() == []

@@ -11,7 +11,7 @@ import multiprocessing
 import os
 import shlex
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -64,6 +64,14 @@ def select_part(units: list[Unit], part: tuple[int, int]) -> list[Unit]:
 
 def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int) -> dict:
     """Write one unit's shards and its part record; on failure remove what it wrote and re-raise."""
+    return ingest_unit_behind(source, unit, out_dir, skip_bad, max_shard_bytes).result()
+
+
+def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int) -> Future:
+    """ingest_unit, returning once every frame is read and checked: the unit's writer thread finishes its
+    shards and then writes the part record, while the caller starts on the next unit. The future holds
+    the part record, or the error (the unit's files removed). Errors in reading or checking frames are
+    raised here, as by ingest_unit."""
     writer = ShardWriter(out_dir, unit.id, max_shard_bytes)
     scenes: dict[str, dict] = {}
     skipped: list[dict] = []
@@ -101,25 +109,28 @@ def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_s
             s = scenes.setdefault(frame.scene, {"name": frame.scene, "frames": 0, "t_start_ns": frame.timestamp_ns})
             s["frames"] += 1
             s["t_end_ns"] = frame.timestamp_ns
-        shards = writer.close()
+        if not writer.rows and not skip_bad:
+            raise TritoolError(f"unit {unit.id} produced no frames", source.path)
+        report = source.unit_report(unit)
     except BaseException:
         writer.abort()
         raise
-    if not shards and not skip_bad:
-        writer.abort()
-        raise TritoolError(f"unit {unit.id} produced no frames", source.path)
-    record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped}
-    report = source.unit_report(unit)
-    if report is not None:
-        record["source_report"] = report
-    # Not fsynced one unit at a time: a part record whose shards did not reach the disk fails read_part's
-    # size/sha256 check and the unit is redone; ingest() fsyncs all shards and parts before the manifest.
-    write_part(out_dir, record, durable=False)
-    return record
+
+    def write_record(shards: list[dict]) -> dict:  # in the writer's thread, once the shards are complete
+        record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped}
+        if report is not None:
+            record["source_report"] = report
+        # Not fsynced one unit at a time: a part record whose shards did not reach the disk fails
+        # read_part's size/sha256 check and the unit is redone; ingest() fsyncs all shards and parts
+        # before the manifest.
+        write_part(out_dir, record, durable=False)
+        return record
+
+    return writer.close_then(write_record)
 
 
-def _ingest_unit_worker(source: Source, args):
-    return ingest_unit(source, *args)
+def _ingest_unit_worker(source: Source, args) -> Future:
+    return ingest_unit_behind(source, *args)
 
 
 # What run_units' pool initializer hands each worker process once (see run_units).
@@ -132,7 +143,11 @@ def _set_worker_shared(shared) -> None:
 
 
 def _call_with_shared(worker: Callable, args):
-    return worker(_WORKER_SHARED, args)
+    return _resolved(worker(_WORKER_SHARED, args))  # a pool process hands back a finished record
+
+
+def _resolved(record):
+    return record.result() if isinstance(record, Future) else record
 
 
 def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_args: Callable, workers: int,
@@ -140,7 +155,9 @@ def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_ar
               start_method: str | None = None) -> dict[str, dict]:
     """Resumable work over units, shared by ingest and token export: `finished(u)` returns the unit's
     part record when it is already done (skipped), else `worker(shared, worker_args(u))` produces it, in
-    this process or in a pool of `workers` processes (worker must be a module-level function). `shared`
+    this process or in a pool of `workers` processes (worker must be a module-level function). A worker
+    may return a Future of the record (ingest_unit_behind): in this process, the next unit starts while
+    the previous one finishes, at most one unit behind. `shared`
     (e.g. the source, with its tables read and maps built) goes to each pool process once, through the
     pool's initializer, and stays warm for all the units that process runs. `start_method` "spawn" is for
     work that runs torch: a process forked after torch's OpenMP threads ran can deadlock in its first
@@ -157,11 +174,19 @@ def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_ar
     if progress:
         progress("skip", done, len(units))
     if workers <= 1 or len(todo) <= 1:
-        for u in todo:
-            records[u.id] = worker(shared, worker_args(u))
-            done += 1
-            if progress:
-                progress(u.id, done, len(units))
+        in_flight: list[tuple[Unit, object]] = []  # the unit just read, and the one before it finishing
+        try:
+            for i, u in enumerate(todo):
+                in_flight.append((u, worker(shared, worker_args(u))))
+                while len(in_flight) > (0 if i == len(todo) - 1 else 1):
+                    v, rec = in_flight.pop(0)
+                    records[v.id] = _resolved(rec)
+                    done += 1
+                    if progress:
+                        progress(v.id, done, len(units))
+        except BaseException:
+            wait([rec for _, rec in in_flight if isinstance(rec, Future)])  # ended: part record complete, or gone
+            raise
     else:
         ctx = multiprocessing.get_context(start_method) if start_method else None
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_set_worker_shared,

@@ -26,7 +26,7 @@ from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import pyarrow as pa
@@ -239,17 +239,26 @@ class ShardWriter:
             else:
                 fut.exception()  # waits; the error that is being handled already says what went wrong
 
+    @property
+    def rows(self) -> int:
+        """Rows written so far, over all shards."""
+        return sum(s["rows"] for s in self.shards) + (self._rows if self._writer is not None else 0)
+
     def _close_current(self):
         if self._writer is None:
             return
         self._submit(_finish_shard, self._writer, self._sink, self._hash)
         self._drain()
+        self._shard_done()
+        # Flushed to disk by the writer's thread while this process goes on with its next unit; not
+        # waited for (ingest fsyncs every shard again, cheaply by then, before the manifest).
+        self._io.submit(_fsync_path, self.out_dir / self.shards[-1]["file"])
+
+    def _shard_done(self) -> None:
+        """The finished shard (footer written, fully hashed) renamed into place and listed."""
         size = self._tmp.stat().st_size
         digest = self._hash.hash.hexdigest()
         self._ctx.__exit__(None, None, None)  # rename into place
-        # Flushed to disk by the writer's thread while this process goes on with its next unit; not
-        # waited for (ingest fsyncs every shard again, cheaply by then, before the manifest).
-        self._io.submit(_fsync_path, self._path)
         self.shards.append(
             {"file": self._path.name, "rows": self._rows, "bytes": size, "sha256": digest, "scenes": self._scenes}
         )
@@ -263,9 +272,50 @@ class ShardWriter:
             self._shutdown(wait=False)  # its last fsync may still run
         return self.shards
 
+    def close_then(self, then: Callable[[list[dict]], object]) -> Future:
+        """close() in the writer's thread, then `then(shards)` there too, while the caller goes on (ingest:
+        with its next unit, instead of waiting for the last batches, the shard's last hash stretch and
+        its footer). The future holds then's result; on any error the writer's files are removed, as by
+        abort(), and the future holds the error. The writer must not be used after this call."""
+        fut: Future = Future()
+        if self._io is None:  # nothing was ever written: nothing to wait for
+            fut.set_result(then(self.close()))
+            return fut
+        self._io.submit(self._close_in_thread, then, fut)
+        self._shutdown(wait=False)  # the thread runs what is queued, then ends
+        return fut
+
+    def _close_in_thread(self, then, fut: Future) -> None:
+        fut.set_running_or_notify_cancel()
+        last = None
+        try:
+            self._drain()  # every batch is written by now (one thread, in order): raises the first failure
+            if self._writer is not None:
+                last = self._path
+                try:
+                    _finish_shard(self._writer, self._sink, self._hash)
+                except OSError as e:
+                    raise TritoolError(f"cannot write ({e.strerror or e})", last) from None
+                self._shard_done()
+            result = then(self.shards)
+        except BaseException as e:
+            self._remove_files()
+            fut.set_exception(e)
+            return
+        fut.set_result(result)
+        if last is not None:  # as in close(): flushed now, not waited for (ingest fsyncs all before the manifest)
+            try:
+                _fsync_path(last)
+            except OSError:
+                pass  # ingest's own fsync of every shard reports it
+
     def abort(self) -> None:
         """Drop the shard being written and every shard this writer already renamed."""
         self._drain(raise_errors=False)
+        self._shutdown()
+        self._remove_files()
+
+    def _remove_files(self) -> None:
         if self._writer is not None:
             for closer in (self._writer.close, self._sink.close, self._hash.close):
                 try:
@@ -274,7 +324,6 @@ class ShardWriter:
                     pass
             self._ctx.__exit__(RuntimeError, None, None)
             self._writer = self._sink = self._ctx = self._hash = None
-        self._shutdown()
         for s in self.shards:
             (self.out_dir / s["file"]).unlink(missing_ok=True)
         self.shards = []
