@@ -60,8 +60,8 @@ class _ReadBackSha256:
     def __init__(self, path: Path, chunk: int = 1 << 20):
         self.file = open(path, "rb", buffering=0)
         self.hash = hashlib.sha256()
-        self._buf = bytearray(chunk)
-        self._view = memoryview(self._buf)
+        self._chunk = chunk
+        self._view: memoryview | None = None  # allocated on first use: most shards only need mapped windows
         self._map = True
 
     def update_to(self, end: int | None = None) -> None:
@@ -79,8 +79,10 @@ class _ReadBackSha256:
                     self.hash.update(view[pos - start:])
                 self.file.seek(end)
                 return
+        if self._view is None:
+            self._view = memoryview(bytearray(self._chunk))
         while end is None or self.file.tell() < end:
-            want = len(self._buf) if end is None else min(len(self._buf), end - self.file.tell())
+            want = self._chunk if end is None else min(self._chunk, end - self.file.tell())
             n = self.file.readinto(self._view[:want])
             if not n:
                 break
