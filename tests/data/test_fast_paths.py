@@ -267,3 +267,24 @@ def test_close_then_runs_in_the_writer_thread_after_the_last_shard(tmp_path):
     assert seen["thread"].startswith("shard-writer") and all(seen["on_disk"])
     # nothing written: then() runs at once, with no shards
     assert ShardWriter(tmp_path, "empty").close_then(lambda shards: shards).result() == []
+
+
+def test_nuscenes_pose_rows_hand_cases():
+    """calibrated_sensor / ego_pose rows -> T (rotation w, x, y, z), and each bad row's message."""
+    from tritool.data.sources.base import BadRecord
+    from tritool.data.sources.nuscenes import _pose
+
+    s = 0.5 ** 0.5
+    T = _pose({"translation": [1, 2, 3], "rotation": [s, 0, 0, s]}, "ego_pose.json")  # 90 deg yaw
+    assert np.allclose(T, [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]], atol=1e-12)
+    bad = {
+        "missing": ({"translation": [1, 2, 3]}, "translation/rotation missing or not numeric ('rotation')"),
+        "text": ({"translation": ["x", 0, 0], "rotation": [1, 0, 0, 0]}, "missing or not numeric"),
+        "not arrays": ({"translation": "1,2,3", "rotation": [1, 0, 0, 0]}, "missing or not numeric"),
+        "short": ({"translation": [1, 2], "rotation": [1, 0, 0, 0]},
+                  "translation must have 3 values and rotation 4 (w,x,y,z), got (2,), (4,)"),
+        "nan": ({"translation": [1, float("nan"), 3], "rotation": [1, 0, 0, 0]}, "NaN/inf in translation [1.0, nan, 3.0]"),
+    }
+    for name, (row, msg) in bad.items():
+        r = _pose(row, "cs.json")
+        assert isinstance(r, BadRecord) and r.where == "cs.json" and msg in r.reason, (name, r)
