@@ -203,15 +203,17 @@ def test_failing_fsync_before_the_manifest_is_one_line_and_no_manifest(tmp_path,
     assert not (tmp_path / "manifest.json").exists()
 
 
-def test_unit_finishing_behind_the_next_one_fails_cleanly(tmp_path, monkeypatch):
-    """Units finish (last batches, footer, part record) in their writer's thread while the next unit is
-    read. A disk failure in that finish is one line naming the shard; the failing unit leaves no shard and
-    no part record, the unit already being read when it failed is finished properly, and a rerun redoes
-    only the failed unit."""
+def test_unit_finishing_behind_the_next_ones_fails_cleanly(tmp_path, monkeypatch):
+    """Units finish (last batches, footer, fsync, part record) in their writer's thread while the next
+    units are read, at most UNITS_BEHIND (2) behind. A disk failure in that finish is one line naming the
+    shard; the failing unit leaves no shard and no part record, the units read meanwhile are finished
+    properly, and a rerun redoes only the failed unit and those never started."""
     import tritool.data.shards as shards
+    from tritool.data.ingest import UNITS_BEHIND
     from tritool.data.shards import read_part
     from tritool.errors import TritoolError
 
+    assert UNITS_BEHIND == 2
     real = shards._finish_shard
 
     def failing(writer, sink, digest):
@@ -220,20 +222,20 @@ def test_unit_finishing_behind_the_next_one_fails_cleanly(tmp_path, monkeypatch)
         real(writer, sink, digest)
 
     monkeypatch.setattr(shards, "_finish_shard", failing)
-    src = FakeSource(scenes=("a", "b", "c", "d"), n=2)
+    scenes = ("a", "b", "c", "d", "e", "f")
+    src = FakeSource(scenes=scenes, n=2)
     with pytest.raises(TritoolError, match=r"b-00000\.arrow: cannot write \(Input/output error\)$"):
         ingest(src, tmp_path, IngestOptions(command="t"))
-    assert src.visited == ["a", "b", "c"]  # b failed while c was being read
-    assert read_part(tmp_path, "a") is not None and read_part(tmp_path, "c") is not None
-    assert read_part(tmp_path, "b") is None
-    assert sorted(p.name for p in tmp_path.glob("*.arrow")) == ["a-00000.arrow", "c-00000.arrow"]
+    assert src.visited == ["a", "b", "c", "d", "e"]  # b's failure is collected once e has been read
+    assert [u for u in "abcde" if read_part(tmp_path, u) is not None] == ["a", "c", "d", "e"]
+    assert sorted(p.name for p in tmp_path.glob("*.arrow")) == [f"{u}-00000.arrow" for u in "acde"]
     assert not list(tmp_path.rglob("*.tmp")) and not (tmp_path / "manifest.json").exists()
 
     monkeypatch.setattr(shards, "_finish_shard", real)
-    rerun = FakeSource(scenes=("a", "b", "c", "d"), n=2)
+    rerun = FakeSource(scenes=scenes, n=2)
     m = ingest(rerun, tmp_path, IngestOptions(command="t"))
-    assert rerun.visited == ["b", "d"]
-    assert [s["file"] for s in m["shards"]] == [f"{u}-00000.arrow" for u in "abcd"]
+    assert rerun.visited == ["b", "f"]
+    assert [s["file"] for s in m["shards"]] == [f"{u}-00000.arrow" for u in scenes]
 
 
 def test_reading_error_waits_for_the_unit_behind(tmp_path):
@@ -288,3 +290,42 @@ def test_nuscenes_pose_rows_hand_cases():
     for name, (row, msg) in bad.items():
         r = _pose(row, "cs.json")
         assert isinstance(r, BadRecord) and r.where == "cs.json" and msg in r.reason, (name, r)
+
+
+def test_part_record_follows_its_shards_fsync_and_resume_trusts_it(tmp_path, monkeypatch):
+    """A unit's part record is written only after every one of its shards was fsynced, and says so
+    (`shards_fsynced`); a resume then checks those shards' sizes, not their hashes. Records without the
+    mark (older runs) are still re-hashed, and a shard of another size is redone either way."""
+    import json as _json
+
+    import tritool.data.shards as shards
+    from tritool.data.shards import part_path, read_part
+
+    events = []
+    real_fsync, real_write = shards._fsync_path, shards.write_json_atomic
+    monkeypatch.setattr(shards, "_fsync_path", lambda p: (events.append(("fsync", p.name)), real_fsync(p)))
+    monkeypatch.setattr(shards, "write_json_atomic",
+                        lambda p, data, **kw: (events.append(("write", p.name)), real_write(p, data, **kw)))
+    ingest(FakeSource(scenes=("a", "b"), n=3), tmp_path, IngestOptions(command="t", max_shard_bytes=2500))
+    for unit in "ab":
+        rec = _json.loads(part_path(tmp_path, unit).read_text())
+        assert rec["shards_fsynced"] is True and len(rec["shards"]) > 1
+        written = events.index(("write", f"{unit}.json"))
+        assert all(events.index(("fsync", s["file"])) < written for s in rec["shards"])
+
+    monkeypatch.setattr(shards, "sha256_file", lambda p: pytest.fail(f"re-hashed {p}"))
+    assert read_part(tmp_path, "a") is not None
+    shard = tmp_path / _json.loads(part_path(tmp_path, "a").read_text())["shards"][0]["file"]
+    shard.write_bytes(shard.read_bytes() + b"x")
+    assert read_part(tmp_path, "a") is None  # size changed
+
+    monkeypatch.setattr(shards, "sha256_file", sha256_file)
+    rec = _json.loads(part_path(tmp_path, "b").read_text())
+    del rec["shards_fsynced"]
+    part_path(tmp_path, "b").write_text(_json.dumps(rec))
+    first = tmp_path / rec["shards"][0]["file"]
+    data = bytearray(first.read_bytes())
+    data[100] ^= 0xFF
+    first.write_bytes(bytes(data))
+    assert sha256_file(first) != rec["shards"][0]["sha256"]
+    assert read_part(tmp_path, "b") is None  # no mark: hashed, and the flipped byte found

@@ -116,13 +116,13 @@ def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool
         writer.abort()
         raise
 
-    def write_record(shards: list[dict]) -> dict:  # in the writer's thread, once the shards are complete
-        record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped}
+    def write_record(shards: list[dict]) -> dict:  # in the writer's thread, once the shards are on disk
+        record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped,
+                  "shards_fsynced": True}
         if report is not None:
             record["source_report"] = report
-        # Not fsynced one unit at a time: a part record whose shards did not reach the disk fails
-        # read_part's size/sha256 check and the unit is redone; ingest() fsyncs all shards and parts
-        # before the manifest.
+        # The record itself is not fsynced: one lost in a crash only means the unit is redone; ingest()
+        # fsyncs all shards and parts before the manifest.
         write_part(out_dir, record, durable=False)
         return record
 
@@ -150,6 +150,11 @@ def _resolved(record):
     return record.result() if isinstance(record, Future) else record
 
 
+# Units that may still be finishing (last writes, fsync, part record) while the next is read. One hid the
+# last writes but not the fsync of one-frame units (40 of them: 0.13 s against 0.10 s with two, A/B).
+UNITS_BEHIND = 2
+
+
 def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_args: Callable, workers: int,
               progress: Callable[[str, int, int], None] | None = None, shared=None,
               start_method: str | None = None) -> dict[str, dict]:
@@ -157,7 +162,7 @@ def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_ar
     part record when it is already done (skipped), else `worker(shared, worker_args(u))` produces it, in
     this process or in a pool of `workers` processes (worker must be a module-level function). A worker
     may return a Future of the record (ingest_unit_behind): in this process, the next unit starts while
-    the previous one finishes, at most one unit behind. `shared`
+    the previous ones finish, at most UNITS_BEHIND of them. `shared`
     (e.g. the source, with its tables read and maps built) goes to each pool process once, through the
     pool's initializer, and stays warm for all the units that process runs. `start_method` "spawn" is for
     work that runs torch: a process forked after torch's OpenMP threads ran can deadlock in its first
@@ -174,11 +179,11 @@ def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_ar
     if progress:
         progress("skip", done, len(units))
     if workers <= 1 or len(todo) <= 1:
-        in_flight: list[tuple[Unit, object]] = []  # the unit just read, and the one before it finishing
+        in_flight: list[tuple[Unit, object]] = []  # the unit just read, and up to UNITS_BEHIND finishing
         try:
             for i, u in enumerate(todo):
                 in_flight.append((u, worker(shared, worker_args(u))))
-                while len(in_flight) > (0 if i == len(todo) - 1 else 1):
+                while len(in_flight) > (0 if i == len(todo) - 1 else 1 + UNITS_BEHIND):
                     v, rec = in_flight.pop(0)
                     records[v.id] = _resolved(rec)
                     done += 1

@@ -192,6 +192,7 @@ class ShardWriter:
         self._io: ThreadPoolExecutor | None = None
         self._pending: deque[tuple[Future, Path, int]] = deque()  # (background write, its shard, its bytes)
         self._pending_bytes = 0
+        self._fsyncs: list[tuple[Future, Path]] = []  # of the shards finished so far (close_then checks them)
         self._rows = 0
         self._bytes = 0
         self._scenes: list[str] = []
@@ -254,7 +255,8 @@ class ShardWriter:
         self._shard_done()
         # Flushed to disk by the writer's thread while this process goes on with its next unit; not
         # waited for (ingest fsyncs every shard again, cheaply by then, before the manifest).
-        self._io.submit(_fsync_path, self.out_dir / self.shards[-1]["file"])
+        path = self.out_dir / self.shards[-1]["file"]
+        self._fsyncs.append((self._io.submit(_fsync_path, path), path))
 
     def _shard_done(self) -> None:
         """The finished shard (footer written, fully hashed) renamed into place and listed."""
@@ -277,8 +279,10 @@ class ShardWriter:
     def close_then(self, then: Callable[[list[dict]], object]) -> Future:
         """close() in the writer's thread, then `then(shards)` there too, while the caller goes on (ingest:
         with its next unit, instead of waiting for the last batches, the shard's last hash stretch and
-        its footer). The future holds then's result; on any error the writer's files are removed, as by
-        abort(), and the future holds the error. The writer must not be used after this call."""
+        its footer). `then` runs once every shard is fsynced, so what it writes (ingest: the part record)
+        vouches for the shards' content. The future holds then's result; on any error the writer's files
+        are removed, as by abort(), and the future holds the error. The writer must not be used after
+        this call."""
         fut: Future = Future()
         if self._io is None:  # nothing was ever written: nothing to wait for
             fut.set_result(then(self.close()))
@@ -289,27 +293,24 @@ class ShardWriter:
 
     def _close_in_thread(self, then, fut: Future) -> None:
         fut.set_running_or_notify_cancel()
-        last = None
         try:
             self._drain()  # every batch is written by now (one thread, in order): raises the first failure
+            for done, path in self._fsyncs:  # earlier shards' fsyncs: done by now too
+                _result(done, path)
             if self._writer is not None:
-                last = self._path
+                path = self._path
                 try:
                     _finish_shard(self._writer, self._sink, self._hash)
+                    self._shard_done()
+                    _fsync_path(path)
                 except OSError as e:
-                    raise TritoolError(f"cannot write ({e.strerror or e})", last) from None
-                self._shard_done()
+                    raise TritoolError(f"cannot write ({e.strerror or e})", path) from None
             result = then(self.shards)
         except BaseException as e:
             self._remove_files()
             fut.set_exception(e)
             return
         fut.set_result(result)
-        if last is not None:  # as in close(): flushed now, not waited for (ingest fsyncs all before the manifest)
-            try:
-                _fsync_path(last)
-            except OSError:
-                pass  # ingest's own fsync of every shard reports it
 
     def abort(self) -> None:
         """Drop the shard being written and every shard this writer already renamed."""
@@ -376,7 +377,10 @@ def part_path(out_dir: Path, unit: str) -> Path:
 
 
 def read_part(out_dir: Path, unit: str, verify: bool = True) -> dict | None:
-    """The completion record of a unit, or None if it is missing or its shards no longer match."""
+    """The completion record of a unit, or None if it is missing or its shards no longer match: same
+    size, and (verify) same sha256. A record marked `shards_fsynced` was written only after its shards
+    were on disk (ShardWriter.close_then), so after a crash it exists only if they are complete: their
+    sizes are checked, not their hashes (re-hashing cost ~0.9 s per GB already ingested on every resume)."""
     p = part_path(out_dir, unit)
     if not p.exists():
         return None
@@ -386,7 +390,9 @@ def read_part(out_dir: Path, unit: str, verify: bool = True) -> dict | None:
         return None
     for s in rec.get("shards", []):
         f = Path(out_dir) / s["file"]
-        if not f.exists() or f.stat().st_size != s["bytes"] or (verify and sha256_file(f) != s["sha256"]):
+        if not f.exists() or f.stat().st_size != s["bytes"]:
+            return None
+        if verify and not rec.get("shards_fsynced") and sha256_file(f) != s["sha256"]:
             return None
     return rec
 
