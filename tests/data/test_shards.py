@@ -86,6 +86,13 @@ def test_workers_give_same_shards_as_serial(tmp_path):
     a = ingest(FakeSource(), tmp_path / "w1", IngestOptions(workers=1, command="t"))
     b = ingest(FakeSource(), tmp_path / "w2", IngestOptions(workers=2, command="t"))
     assert [(s["file"], s["sha256"]) for s in a["shards"]] == [(s["file"], s["sha256"]) for s in b["shards"]]
+    # Pool workers return finished records without waiting for the shards' fsync, so their records are not
+    # marked: a resume re-hashes those shards (in-process records are marked and only size-checked).
+    import json
+
+    marks = {d: {json.loads(p.read_text()).get("shards_fsynced") for p in (tmp_path / d / "parts").iterdir()}
+             for d in ("w1", "w2")}
+    assert marks == {"w1": {True}, "w2": {None}}
 
 
 def test_split_assignment_stable_and_explicit():

@@ -62,16 +62,21 @@ def select_part(units: list[Unit], part: tuple[int, int]) -> list[Unit]:
     return [u for i, u in enumerate(units) if i % n == k - 1]
 
 
-def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int) -> dict:
+def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int,
+                fsync_first: bool = True) -> dict:
     """Write one unit's shards and its part record; on failure remove what it wrote and re-raise."""
-    return ingest_unit_behind(source, unit, out_dir, skip_bad, max_shard_bytes).result()
+    return ingest_unit_behind(source, unit, out_dir, skip_bad, max_shard_bytes, fsync_first).result()
 
 
-def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int) -> Future:
+def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int,
+                       fsync_first: bool = True) -> Future:
     """ingest_unit, returning once every frame is read and checked: the unit's writer thread finishes its
     shards and then writes the part record, while the caller starts on the next unit. The future holds
     the part record, or the error (the unit's files removed). Errors in reading or checking frames are
-    raised here, as by ingest_unit."""
+    raised here, as by ingest_unit. fsync_first: the shards reach the disk before the part record is
+    written, which marks it `shards_fsynced` (a resume then need not re-hash them); worth it where the
+    wait is hidden behind the next units (one process), not in pool workers, which return finished
+    records (MCAP benchmark, 2 workers: 540 -> 430-495 MB/s with it)."""
     writer = ShardWriter(out_dir, unit.id, max_shard_bytes)
     scenes: dict[str, dict] = {}
     skipped: list[dict] = []
@@ -117,8 +122,9 @@ def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool
         raise
 
     def write_record(shards: list[dict]) -> dict:  # in the writer's thread, once the shards are on disk
-        record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped,
-                  "shards_fsynced": True}
+        record = {"unit": unit.id, "shards": shards, "scenes": list(scenes.values()), "rig": rig, "skipped": skipped}
+        if fsync_first:
+            record["shards_fsynced"] = True
         if report is not None:
             record["source_report"] = report
         # The record itself is not fsynced: one lost in a crash only means the unit is redone; ingest()
@@ -126,7 +132,7 @@ def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool
         write_part(out_dir, record, durable=False)
         return record
 
-    return writer.close_then(write_record)
+    return writer.close_then(write_record, fsync_first)
 
 
 def _ingest_unit_worker(source: Source, args) -> Future:
@@ -225,7 +231,8 @@ def ingest(
     created_manifest_dir = not (out_dir / MANIFEST).exists()
     try:
         records = run_units(mine, lambda u: read_part(out_dir, u.id), _ingest_unit_worker,
-                            lambda u: (u, out_dir, opts.skip_bad, opts.max_shard_bytes), opts.workers, progress,
+                            lambda u: (u, out_dir, opts.skip_bad, opts.max_shard_bytes, opts.workers <= 1),
+                            opts.workers, progress,
                             shared=source)
     except BaseException:
         # Finished units keep their part records (a rerun resumes); nothing else is left behind.

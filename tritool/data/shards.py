@@ -276,41 +276,50 @@ class ShardWriter:
             self._shutdown(wait=False)  # its last fsync may still run
         return self.shards
 
-    def close_then(self, then: Callable[[list[dict]], object]) -> Future:
+    def close_then(self, then: Callable[[list[dict]], object], fsync_first: bool = True) -> Future:
         """close() in the writer's thread, then `then(shards)` there too, while the caller goes on (ingest:
         with its next unit, instead of waiting for the last batches, the shard's last hash stretch and
-        its footer). `then` runs once every shard is fsynced, so what it writes (ingest: the part record)
-        vouches for the shards' content. The future holds then's result; on any error the writer's files
+        its footer). With fsync_first, `then` runs once every shard is fsynced, so what it writes (ingest:
+        the part record) vouches for the shards' content; without, the last shard is fsynced after `then`,
+        not waited for. The future holds then's result; on any error the writer's files
         are removed, as by abort(), and the future holds the error. The writer must not be used after
         this call."""
         fut: Future = Future()
         if self._io is None:  # nothing was ever written: nothing to wait for
             fut.set_result(then(self.close()))
             return fut
-        self._io.submit(self._close_in_thread, then, fut)
+        self._io.submit(self._close_in_thread, then, fut, fsync_first)
         self._shutdown(wait=False)  # the thread runs what is queued, then ends
         return fut
 
-    def _close_in_thread(self, then, fut: Future) -> None:
+    def _close_in_thread(self, then, fut: Future, fsync_first: bool) -> None:
         fut.set_running_or_notify_cancel()
+        last = None
         try:
             self._drain()  # every batch is written by now (one thread, in order): raises the first failure
-            for done, path in self._fsyncs:  # earlier shards' fsyncs: done by now too
-                _result(done, path)
+            if fsync_first:
+                for done, path in self._fsyncs:  # earlier shards' fsyncs: done by now too
+                    _result(done, path)
             if self._writer is not None:
-                path = self._path
+                last = self._path
                 try:
                     _finish_shard(self._writer, self._sink, self._hash)
                     self._shard_done()
-                    _fsync_path(path)
+                    if fsync_first:
+                        _fsync_path(last)
                 except OSError as e:
-                    raise TritoolError(f"cannot write ({e.strerror or e})", path) from None
+                    raise TritoolError(f"cannot write ({e.strerror or e})", last) from None
             result = then(self.shards)
         except BaseException as e:
             self._remove_files()
             fut.set_exception(e)
             return
         fut.set_result(result)
+        if last is not None and not fsync_first:  # as in close(): not waited for; ingest fsyncs all again
+            try:
+                _fsync_path(last)
+            except OSError:
+                pass  # ingest's own fsync of every shard before the manifest reports it
 
     def abort(self) -> None:
         """Drop the shard being written and every shard this writer already renamed."""
