@@ -67,6 +67,23 @@ def _time_ingest(src: Path, out: Path, fmt: str, workers: int) -> float:
     return time.perf_counter() - t0
 
 
+def _time_resume(src: Path, out: Path, fmt: str, workers: int) -> dict:
+    """A rerun of a finished ingest (every unit skipped, the manifest rebuilt), against re-hashing its
+    shards: what the rerun would cost if it verified every shard's sha256 (records from pool workers
+    are re-hashed; those written after their shards' fsync are size-checked)."""
+    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.data.shards import sha256_file
+    from tritool.data.sources import open_source
+
+    t0 = time.perf_counter()
+    m = ingest(open_source(src, fmt), out, IngestOptions(workers=workers, command="bench"))
+    rerun = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for s in m["shards"]:
+        sha256_file(out / s["file"])
+    return {"rerun_done_s": rerun, "rehash_all_s": time.perf_counter() - t0}
+
+
 def _shifted(f, scene: str, index: int, dt_ns: int):
     """Frame f as frame `index` of `scene`, every timestamp moved by dt_ns (replicas must not share stamps)."""
     cams = [dataclasses.replace(c, timestamp_ns=c.timestamp_ns + dt_ns) for c in f.cameras]
@@ -161,21 +178,25 @@ def main(argv=None) -> dict:
             mb = sum(p.stat().st_size for p in _files(src)) / 1e6
             for workers in (1, 2):
                 cps, ins = [], []
+                resume = None
                 for rep in range(a.repeats):  # medians: single copies of a few MB are noisy
                     cps.append(_time_cp(src, tmp / f"cp-{fmt}-{workers}-{rep}"))
                     ins.append(_time_ingest(src, tmp / f"shards-{fmt}-{workers}-{rep}", fmt, workers))
+                    if rep == 0:
+                        resume = _time_resume(src, tmp / f"shards-{fmt}-{workers}-{rep}", fmt, workers)
                     shutil.rmtree(tmp / f"cp-{fmt}-{workers}-{rep}")
                     shutil.rmtree(tmp / f"shards-{fmt}-{workers}-{rep}")
                 cp_s, in_s = statistics.median(cps), statistics.median(ins)
                 results.append({"format": fmt, "workers": workers, "source_mb": mb,
                                 "ingest_mb_s": mb / in_s, "cp_mb_s": mb / cp_s, "ratio_to_cp": cp_s / in_s,
-                                "ingest_s": in_s, "cp_s": cp_s, "repeats": a.repeats})
+                                "ingest_s": in_s, "cp_s": cp_s, "repeats": a.repeats, **resume})
     report = {"benchmark": "ingest", "source": str(a.real or "sample_data/nuscenes"), "baseline": "cp -r of the same source files, same disk, warm cache, same run",
               "target_ratio": 0.5, "copies": copies, "frames_per_scene": a.frames_per_scene, "load_avg_1m": {"before": load_before, "after": _loadavg()},
               "cpus": os.cpu_count(), "results": results}
     for r in results:
         print(f"{r['format']:9s} workers={r['workers']}  {r['source_mb']:.1f} MB  ingest {r['ingest_mb_s']:.1f} MB/s  "
-              f"cp {r['cp_mb_s']:.1f} MB/s  ratio {r['ratio_to_cp']:.2f}")
+              f"cp {r['cp_mb_s']:.1f} MB/s  ratio {r['ratio_to_cp']:.2f}  rerun when done {r['rerun_done_s']:.3f} s "
+              f"(re-hashing the shards: {r['rehash_all_s']:.3f} s)")
     if a.out:
         a.out.write_text(json.dumps(report, indent=2))
     return report
