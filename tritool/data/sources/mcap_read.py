@@ -2,8 +2,8 @@
 
 `iter_indexed(f, summary, topics)` yields the same (schema, channel, message) tuples, in the same order, as
 `mcap`'s `SeekingReader.iter_messages(topics, log_time_order=True)` (test: tests/data/test_mcap_read.py),
-with the library's own records and summary. Three things make it ~1.5x cheaper per byte, which is what
-MCAP ingest throughput is bound by:
+with the library's own records and summary. The reader was the largest single part of MCAP ingest's main
+thread; three things make raw iteration ~1.5x cheaper (benchmark logs: 0.13 s against 0.20 s for 266 MB):
 
 - the chunk CRC-32 is computed by ISA-L (`isal`, ~30 GB/s here) instead of zlib 1.2.13 (~3.6 GB/s);
 - each message's data is a zero-copy `memoryview` into the decompressed chunk (the library copies every
