@@ -329,3 +329,23 @@ def test_part_record_follows_its_shards_fsync_and_resume_trusts_it(tmp_path, mon
     first.write_bytes(bytes(data))
     assert sha256_file(first) != rec["shards"][0]["sha256"]
     assert read_part(tmp_path, "b") is None  # no mark: hashed, and the flipped byte found
+
+
+def test_part_record_write_failure_is_one_line_and_leaves_nothing_of_the_unit(tmp_path, monkeypatch):
+    import tritool.data.ingest as ingest_mod
+    from tritool.data.shards import read_part
+    from tritool.errors import TritoolError
+
+    real = ingest_mod.write_part
+
+    def failing(out_dir, record, durable=True):
+        if record["unit"] == "b":
+            raise OSError(28, "No space left on device")
+        real(out_dir, record, durable)
+
+    monkeypatch.setattr(ingest_mod, "write_part", failing)
+    with pytest.raises(TritoolError, match=r"parts/b\.json: cannot write \(No space left on device\)$"):
+        ingest(FakeSource(scenes=("a", "b"), n=2), tmp_path, IngestOptions(command="t"))
+    assert read_part(tmp_path, "a") is not None and read_part(tmp_path, "b") is None
+    assert sorted(p.name for p in tmp_path.glob("*.arrow")) == ["a-00000.arrow"]
+    assert not list(tmp_path.rglob("*.tmp")) and not (tmp_path / "manifest.json").exists()

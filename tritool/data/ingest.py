@@ -24,6 +24,7 @@ from tritool.data.shards import (
     PARTS,
     ShardWriter,
     build_manifest,
+    cannot_write,
     part_path,
     read_part,
     rig_summary,
@@ -62,18 +63,12 @@ def select_part(units: list[Unit], part: tuple[int, int]) -> list[Unit]:
     return [u for i, u in enumerate(units) if i % n == k - 1]
 
 
-def ingest_unit(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int,
-                fsync_first: bool = True) -> dict:
-    """Write one unit's shards and its part record; on failure remove what it wrote and re-raise."""
-    return ingest_unit_behind(source, unit, out_dir, skip_bad, max_shard_bytes, fsync_first).result()
-
-
 def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int,
                        fsync_first: bool = True) -> Future:
-    """ingest_unit, returning once every frame is read and checked: the unit's writer thread finishes its
-    shards and then writes the part record, while the caller starts on the next unit. The future holds
-    the part record, or the error (the unit's files removed). Errors in reading or checking frames are
-    raised here, as by ingest_unit. fsync_first: the shards reach the disk before the part record is
+    """Write one unit's shards and its part record, returning once every frame is read and checked: the
+    unit's writer thread finishes its shards and then writes the part record, while the caller starts on
+    the next unit. The future holds the part record, or the error (the unit's files removed). Errors in
+    reading or checking frames are raised here, after removing what the unit wrote. fsync_first: the shards reach the disk before the part record is
     written, which marks it `shards_fsynced` (a resume then need not re-hash them); worth it where the
     wait is hidden behind the next units (one process), not in pool workers, which return finished
     records (MCAP benchmark, 2 workers: 540 -> 430-495 MB/s with it)."""
@@ -129,7 +124,10 @@ def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool
             record["source_report"] = report
         # The record itself is not fsynced: one lost in a crash only means the unit is redone; ingest()
         # fsyncs all shards and parts before the manifest.
-        write_part(out_dir, record, durable=False)
+        try:
+            write_part(out_dir, record, durable=False)
+        except OSError as e:
+            raise cannot_write(e, part_path(out_dir, unit.id)) from None
         return record
 
     return writer.close_then(write_record, fsync_first)

@@ -308,7 +308,7 @@ class ShardWriter:
                     if fsync_first:
                         _fsync_path(last)
                 except OSError as e:
-                    raise TritoolError(f"cannot write ({e.strerror or e})", last) from None
+                    raise cannot_write(e, last) from None
             result = then(self.shards)
         except BaseException as e:
             self._remove_files()
@@ -352,7 +352,12 @@ def _result(fut: Future, path: Path) -> None:
     try:
         fut.result()
     except OSError as e:
-        raise TritoolError(f"cannot write ({e.strerror or e})", path) from None
+        raise cannot_write(e, path) from None
+
+
+def cannot_write(e: OSError, path: Path) -> TritoolError:
+    """A failing disk (full, read-only, gone) as one line naming the file."""
+    return TritoolError(f"cannot write ({e.strerror or e})", path)
 
 
 # The writer's thread hashes what it wrote once 4 MB have gathered, not after every batch: each call into
