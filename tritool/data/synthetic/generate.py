@@ -66,11 +66,13 @@ def generate_scene(
     depth_scale: float = DEFAULT_DEPTH_SCALE,
     with_depth: bool = True,
     spec: SceneSpec | None = None,
+    extra: dict | None = None,
 ) -> list[Frame]:
     """Render `n_frames` frames of the scene of `seed` (or of `spec`) into the rig (or the named cameras).
 
     Returns tritool Frames: cameras in rig order, JPEG bytes, K for `image_hw` (H, W), T_ego_cam,
     T_world_ego at each camera's own timestamp, and the depth PNG in `depth_bytes` (`depth_scale` m/unit).
+    `extra` joins the "synthetic" record of every image's extra_json (e.g. a planning scenario label).
     """
     if n_frames < 1:
         raise TritoolError(f"n_frames must be >= 1, got {n_frames}")
@@ -87,7 +89,8 @@ def generate_scene(
         for cam in cams:
             cts = ts + cam.time_offset_ns
             rgb, depth, K, T_world_ego = render_camera(scene, cam, cts, (H, W))
-            extra = {"synthetic": {"seed": int(scene.seed), "scene": name, "generator_version": GENERATOR_VERSION}}
+            meta = {"synthetic": {"seed": int(scene.seed), "scene": name, "generator_version": GENERATOR_VERSION,
+                                  **(extra or {})}}
             images.append(
                 CameraImage(
                     name=cam.name,
@@ -102,7 +105,7 @@ def generate_scene(
                     T_world_ego=T_world_ego,
                     depth_bytes=encode_depth_png(depth, depth_scale) if with_depth else None,
                     depth_scale=float(depth_scale) if with_depth else 0.0,
-                    extra_json=json.dumps(extra, sort_keys=True),
+                    extra_json=json.dumps(meta, sort_keys=True),
                     source_ref=f"synthetic:{name}:frame={k}:{cam.name}",
                 )
             )

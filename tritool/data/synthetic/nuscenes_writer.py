@@ -109,6 +109,8 @@ def write_nuscenes(frames_by_scene: dict[str, list[Frame]], out_dir: str | Path,
             extra = json.loads(frames[0].cameras[0].extra_json or "{}").get("synthetic", {})
             if "seed" in extra:
                 desc = f"synthetic street scene (tritool.data.synthetic), seed {extra['seed']}"
+            if "scenario" in extra:
+                desc += f", planning scenario {extra['scenario']}"
         except (ValueError, IndexError, AttributeError):
             desc = ""
         tables["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": len(frames),

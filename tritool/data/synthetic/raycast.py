@@ -119,7 +119,7 @@ def ground_color(scene: SceneSpec, p: np.ndarray, d: np.ndarray, dist: np.ndarra
     fp_along = fp_perp / np.maximum(np.abs(dn[:, 2]), 0.01)
     hx, hy = dn[:, 0], dn[:, 1]
     hn = np.hypot(hx, hy) + 1e-12
-    head = road.kappa * s
+    head = road.heading(s)
     c_l = np.abs((-np.sin(head) * hx + np.cos(head) * hy) / hn)  # |cos| between ray and lateral axis
     fp_l = np.hypot(fp_along * c_l, fp_perp * np.sqrt(np.clip(1 - c_l**2, 0, 1)))
     fp_s = np.hypot(fp_along * np.sqrt(np.clip(1 - c_l**2, 0, 1)), fp_perp * c_l)
@@ -265,6 +265,20 @@ def _car_color(box: Box, face, p, fp) -> np.ndarray:
     return np.where(top[:, None], top_col, out)
 
 
+BRAKE_LIGHT_RGB = np.array([1.0, 0.10, 0.05])
+
+
+def _brake_lights(box: Box, face, p, fp) -> np.ndarray:
+    """Coverage (N,) of a braking car's lights (planning scenarios: box.tex["brake"]) on its rear face: larger
+    than the tail lights, plus a high centre light. They glow: render_view puts them on after shading."""
+    L, W, H = box.size
+    y, z = p[:, 1], p[:, 2] + H / 2
+    cov = np.maximum(_box2(y, z, W / 2 - 0.3, 0.24, 0.47 * H, 0.08 * H, fp),
+                     _box2(y, z, -(W / 2 - 0.3), 0.24, 0.47 * H, 0.08 * H, fp))
+    cov = np.maximum(cov, _box2(y, z, 0.0, 0.3, 0.86 * H, 0.04 * H, fp))
+    return cov * (face == 1)
+
+
 def _box_color(box: Box, face, p_local, fp) -> np.ndarray:
     L, W, H = box.size
     if box.kind == "car":
@@ -278,6 +292,10 @@ def _box_color(box: Box, face, p_local, fp) -> np.ndarray:
         a = np.where(top, p_local[:, 0], a)
         b = np.where(top, p_local[:, 1], b)
         return _building_color(box, face, a, b, La, fp)
+    if box.kind == "barrier":  # road works: diagonal white stripes on the box colour (orange), plain top
+        white = _stripes(a + b, 0.8, 0.0, 0.2, fp)
+        col = _mix(np.broadcast_to(np.asarray(box.color), (len(a), 3)), (0.95, 0.95, 0.93), white)
+        return np.where((face == 4)[:, None], np.asarray(box.color) * 0.9, col)
     # pole: brushed grey
     n = _fbm(a * 4.0, b * 0.5, box.tex_seed, 1.0, 2, fp)
     return np.asarray(box.color) * (0.85 + 0.3 * n)[:, None]
@@ -323,6 +341,8 @@ def render_view(scene: SceneSpec, K: np.ndarray, T_road_cam: np.ndarray, image_h
         uv, z, _ = project(K, T, corners)
         zmin = z.min(axis=1)
         behind = z.max(axis=1) <= 1e-3
+        if scene.box_cull_distance is not None:  # boxes wholly beyond it are not drawn (planning scenes)
+            behind = behind | (zmin > scene.box_cull_distance)
         umin = np.floor(uv[..., 0].min(axis=1)).astype(np.int64) - 1
         umax = np.ceil(uv[..., 0].max(axis=1)).astype(np.int64) + 2
         vmin = np.floor(uv[..., 1].min(axis=1)).astype(np.int64) - 1
@@ -393,6 +413,8 @@ def render_view(scene: SceneSpec, K: np.ndarray, T_road_cam: np.ndarray, image_h
             col = _box_color(box, f, p_l, fp)
             shade = 0.55 + 0.5 * np.clip((n_l @ R.T) @ sun, 0.0, 1.0)
             rgb_f[g] = col * shade[:, None]
+            if box.kind == "car" and box.tex.get("brake"):
+                rgb_f[g] = _mix(rgb_f[g], BRAKE_LIGHT_RGB, _brake_lights(box, f, p_l, fp))
     if sky.any():
         rgb[sky] = sky_color(scene, d[sky])
     # distance haze towards the horizon colour

@@ -8,7 +8,9 @@ non-trivial like real logs). The road centreline is an arc of constant signed cu
     c(s) = (sin(kappa s) / kappa, (1 - cos(kappa s)) / kappa),  heading(s) = kappa s,
     left normal n(s) = (-sin(kappa s), cos(kappa s)).
 
-A point at arclength s and lateral offset l (+ left) is c(s) + l n(s). The ego drives in a right-hand
+A point at arclength s and lateral offset l (+ left) is c(s) + l n(s). With `curve_start = s_c` set, the
+road is straight (heading 0) up to s_c and the arc of curvature kappa starts there (planning scenarios: a
+curve ahead that the past trajectory does not reveal). The ego drives in a right-hand
 lane at offset `lateral` with s(t) = s0 + speed * t, heading = heading(s(t)), on flat ground, so
 
     T_road_ego(t) = [Rz(kappa s(t)) | c(s(t)) + lateral n(s(t))],   T_world_ego(t) = T_world_road @ T_road_ego(t),
@@ -39,6 +41,8 @@ def _Rz(a: float) -> np.ndarray:
 @dataclass(frozen=True)
 class Road:
     kappa: float = 0.0  # signed curvature of the centreline (1/m), + = turning left
+    # None: the arc covers every s (kappa * s is the heading). A number s_c: straight up to s_c, the arc after.
+    curve_start: float | None = None
     n_lanes: int = 2  # driving lanes, half each way (right-hand traffic: the ego's lanes have l < 0)
     lane_width: float = 3.5
     parking_width: float = 2.4  # parking strip each side, between the edge line and the curb
@@ -67,10 +71,26 @@ class Road:
         """Arclength s -> (x, y, heading) of the centreline, in the road frame (exact for kappa = 0 too)."""
         s = np.asarray(s, dtype=np.float64)
         k = self.kappa
-        # sin(k s)/k = s sinc(k s / pi); (1 - cos(k s))/k = 2 sin^2(k s / 2)/k = s sin(k s / 2) sinc(k s / (2 pi))
-        x = s * np.sinc(k * s / np.pi)
-        y = s * np.sin(k * s / 2.0) * np.sinc(k * s / (2.0 * np.pi))
-        return x, y, k * s
+        if self.curve_start is None:
+            return _arc(k, s)
+        sc = float(self.curve_start)
+        u = np.maximum(s - sc, 0.0)  # arclength along the arc
+        x, y, h = _arc(k, u)
+        return np.where(s > sc, sc + x, s), np.where(s > sc, y, 0.0), h
+
+    def heading(self, s):
+        """Heading (rad, road frame) of the centreline at arclength s."""
+        s = np.asarray(s, dtype=np.float64)
+        if self.curve_start is None:
+            return self.kappa * s
+        return self.kappa * np.maximum(s - float(self.curve_start), 0.0)
+
+    def curvature(self, s):
+        """Signed curvature (1/m) of the centreline at arclength s."""
+        s = np.asarray(s, dtype=np.float64)
+        if self.curve_start is None:
+            return np.full_like(s, self.kappa)
+        return np.where(s > float(self.curve_start), self.kappa, 0.0)
 
     def point(self, s, l):
         """(s, l) -> road-frame (x, y) and heading of the centreline at s."""
@@ -84,11 +104,33 @@ class Road:
         k = self.kappa
         if k == 0.0:
             return x, y
-        phi = np.arctan2(k * x, 1.0 - k * y)  # angle about the circle centre (0, 1/k), heading of the foot point
-        s = phi / k
-        cx, cy, h = self.centreline(s)
-        l = -(x - cx) * np.sin(h) + (y - cy) * np.cos(h)
-        return s, l
+        if self.curve_start is None:
+            return _arc_coords(k, x, y)
+        sc = float(self.curve_start)
+        # The straight part's foot point (valid for x <= s_c) and the arc's (valid where its angle is >= 0);
+        # where both are valid (inside the bend) the nearer centreline wins.
+        su, lu = _arc_coords(k, x - sc, y)
+        arc_ok = su >= 0.0
+        straight_ok = x <= sc
+        use_arc = arc_ok & (~straight_ok | (np.abs(lu) < np.abs(y)))
+        return np.where(use_arc, sc + su, np.minimum(x, sc)), np.where(use_arc, lu, y)
+
+
+def _arc(k: float, s: np.ndarray):
+    """The arc of curvature k from the origin (heading 0) at arclength s: (x, y, heading)."""
+    # sin(k s)/k = s sinc(k s / pi); (1 - cos(k s))/k = 2 sin^2(k s / 2)/k = s sin(k s / 2) sinc(k s / (2 pi))
+    x = s * np.sinc(k * s / np.pi)
+    y = s * np.sin(k * s / 2.0) * np.sinc(k * s / (2.0 * np.pi))
+    return x, y, k * s
+
+
+def _arc_coords(k: float, x: np.ndarray, y: np.ndarray):
+    """Inverse of the arc (k != 0): (x, y) -> (arclength of the foot point, signed lateral offset)."""
+    phi = np.arctan2(k * x, 1.0 - k * y)  # angle about the circle centre (0, 1/k), heading of the foot point
+    s = phi / k
+    cx, cy, h = _arc(k, s)
+    l = -(x - cx) * np.sin(h) + (y - cy) * np.cos(h)
+    return s, l
 
 
 # ----------------------------------------------------------------------------------------- trajectory
@@ -194,6 +236,7 @@ class SceneSpec:
     sun_dir: tuple[float, float, float] = (0.5, 0.3, 0.81)  # road frame, unit, pointing to the sun
     fog_distance: float = 700.0
     far_distance: float = 400.0  # ground farther than this is drawn as sky (no depth)
+    box_cull_distance: float | None = None  # boxes whose nearest corner is farther (camera z, m) are not drawn
     tex_seed: int = 0
     description: str = ""
 
@@ -264,8 +307,20 @@ def make_scene(seed: int, name: str | None = None, *, empty: bool = False,
     traj = Trajectory(road, speed, road.lane_center(ego_lane), 0.0, T_world_road,
                       BASE_TIMESTAMP_NS + seed * 1_000_000_000_000)
 
+    look = random_look(rng)
+    desc = (f"synthetic street, seed {seed}, {n_lanes} lanes, curvature {kappa:.5f} 1/m, "
+            f"ego {speed:.2f} m/s in lane {ego_lane}")
+    spec = SceneSpec(seed, name, road, traj, (), (), description=desc, **look)
+    if empty:
+        return spec
+    boxes, movers = populate_street(rng, road, s_range, ego_lane, speed)
+    return spec.with_objects(boxes, movers)
+
+
+def random_look(rng) -> dict:
+    """The appearance fields of a SceneSpec (sky, sun, ground colours, texture seed), drawn from rng."""
     sun_az, sun_el = rng.uniform(-np.pi, np.pi), rng.uniform(np.radians(30), np.radians(65))
-    look = dict(
+    return dict(
         asphalt=_jitter(rng, (0.30, 0.30, 0.32), 0.04),
         verge=_jitter(rng, [(0.36, 0.42, 0.24), (0.42, 0.40, 0.30), (0.30, 0.38, 0.22)][int(rng.integers(3))], 0.04),
         verge2=_jitter(rng, (0.46, 0.41, 0.32), 0.04),
@@ -278,14 +333,19 @@ def make_scene(seed: int, name: str | None = None, *, empty: bool = False,
         fog_distance=float(rng.uniform(500.0, 900.0)),
         tex_seed=int(rng.integers(2**31)),
     )
-    desc = (f"synthetic street, seed {seed}, {n_lanes} lanes, curvature {kappa:.5f} 1/m, "
-            f"ego {speed:.2f} m/s in lane {ego_lane}")
-    spec = SceneSpec(seed, name, road, traj, (), (), description=desc, **look)
-    if empty:
-        return spec
 
+
+def populate_street(rng, road: Road, s_range: tuple[float, float], ego_lane: int, ego_speed: float,
+                    traffic_lanes: list[int] | None = None) -> tuple[list[Box], list[Mover]]:
+    """Buildings, parked cars, lamp posts and lane traffic along `road`, drawn from rng.
+
+    traffic_lanes: the lanes (Road.lane_center numbering) that get moving cars; None = every lane, the ego's
+    at the ego speed and clear of the ego (make_scene). Planning scenes pass the lanes their ego never enters.
+    """
     boxes: list[Box] = []
     s_lo, s_hi = s_range
+    n_lanes = road.n_lanes
+    speed = ego_speed
     # buildings on both sides
     for side in (-1.0, 1.0):
         s = s_lo + rng.uniform(0.0, 10.0)
@@ -338,6 +398,8 @@ def make_scene(seed: int, name: str | None = None, *, empty: bool = False,
     # the ego's lane moves at the ego speed and keeps clear of the ego.
     movers: list[Mover] = []
     for k in list(range(n_lanes // 2)) + [-(j + 1) for j in range(n_lanes // 2)]:
+        if traffic_lanes is not None and k not in traffic_lanes:
+            continue
         lane_l = road.lane_center(k)
         if k == ego_lane:
             v = speed
@@ -351,4 +413,4 @@ def make_scene(seed: int, name: str | None = None, *, empty: bool = False,
             if not (k == ego_lane and -14.0 < s < 16.0) and rng.random() < 0.55:
                 movers.append(Mover(car, float(s), float(lane_l + rng.uniform(-0.2, 0.2)), v))
             s += rng.uniform(14.0, 45.0)
-    return spec.with_objects(boxes, movers)
+    return boxes, movers

@@ -1,0 +1,189 @@
+"""Planning scenarios: road geometry by hand, scenario behaviour (the past hides what the future does), labels,
+determinism, and that the images show the cue (brake lights)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tritool.bench.policy_data import sample_ego_trajectory
+from tritool.data.synthetic import FRONT_CAMERAS, Road, camera_spec, render_camera
+from tritool.data.synthetic.planning import PlanningDataConfig, read_scenarios, write_planning_data
+from tritool.data.synthetic.scenarios import (EGO_FRONT_M, PLANNING_SCENARIOS, ProfileMover, anchor_frames,
+                                              make_planning_scene, scenario_of)
+from tritool.errors import TritoolError
+from tritool.geometry.se3 import invert_T, yaw_of
+
+
+# ------------------------------------------------------------------------------------------ road
+@pytest.mark.parametrize("kappa, start, s, l, want_xy, want_h", [
+    # straight part: (s, l)
+    (1 / 50, 20.0, 10.0, -2.0, (10.0, -2.0), 0.0),
+    # a quarter of the left arc of radius 50 from (20, 0): centre (20, 50) -> (70, 50), heading pi/2; right
+    # of the centreline (l = -2) is the +x side there
+    (1 / 50, 20.0, 20.0 + 50 * math.pi / 2, -2.0, (72.0, 50.0), math.pi / 2),
+    # a quarter of the right arc of radius 40 from (5, 0): centre (5, -40) -> (45, -40), heading -pi/2; left = +x
+    (-1 / 40, 5.0, 5.0 + 40 * math.pi / 2, 1.0, (46.0, -40.0), -math.pi / 2),
+])
+def test_road_straight_then_arc_by_hand(kappa, start, s, l, want_xy, want_h):
+    road = Road(kappa=kappa, curve_start=start)
+    x, y, h = road.point(s, l)
+    np.testing.assert_allclose([x, y], want_xy, atol=1e-9)
+    assert float(h) == pytest.approx(want_h, abs=1e-12)
+    assert float(road.heading(s)) == pytest.approx(want_h, abs=1e-12)
+    s2, l2 = road.to_road_coords(np.array(x), np.array(y))
+    assert float(s2) == pytest.approx(s, abs=1e-9) and float(l2) == pytest.approx(l, abs=1e-9)
+
+
+def test_road_without_curve_start_is_the_old_arc():
+    a, b = Road(kappa=1 / 300), Road(kappa=1 / 300, curve_start=None)
+    s = np.linspace(-50, 200, 7)
+    for u, v in zip(a.centreline(s), b.centreline(s)):
+        np.testing.assert_array_equal(u, v)
+    np.testing.assert_array_equal(a.heading(s), (1 / 300) * s)  # the very kappa * s the renderer used before
+
+
+# ------------------------------------------------------------------------------------------ scenarios
+def _relative(spec, frame: int):
+    """Trajectory at the anchor frame, as the benchmark samples it (10 Hz frame poses, ego frame at t0)."""
+    n = 66
+    ts = np.array([spec.frame_timestamp_ns(k) for k in range(n)], dtype=np.int64)
+    poses = np.stack([spec.trajectory.T_world_ego_at_ns(t) for t in ts])
+    return sample_ego_trajectory(ts, poses, int(ts[frame]), 10, 50)
+
+
+@pytest.mark.parametrize("scenario, sign", [("curve_left", 1.0), ("curve_right", -1.0)])
+def test_curve_future_turns_while_the_past_is_straight(scenario, sign):
+    spec, info = make_planning_scene(0, 1, scenario)
+    road, traj = spec.road, spec.trajectory
+    for a in info["anchor_frames"]:
+        tr = _relative(spec, a)
+        assert tr["valid"].all()
+        past_yaw, past_y = tr["yaw"][:11], tr["xy"][:11, 1]
+        assert np.abs(past_yaw).max() < 1e-9 and np.abs(past_y).max() < 1e-6  # straight, in the ego's own line
+        assert sign * tr["yaw"][-1] > 0.15  # ~9 degrees or more of turn within 5 s
+        ahead = road.curve_start - traj.s_at(a * 0.1)
+        assert 18.0 <= ahead <= 40.0
+    # the road drives the ego: it stays on its lane centre through the bend, heading along the road
+    l0 = road.lane_center(info["ego_lane"])
+    for t in np.linspace(0.0, 6.5, 27):
+        T = traj.T_road_ego(t)
+        s, l = road.to_road_coords(np.array(T[0, 3]), np.array(T[1, 3]))
+        assert float(l) == pytest.approx(l0, abs=1e-6) and float(s) == pytest.approx(traj.s_at(t), abs=1e-6)
+        assert yaw_of(T) == pytest.approx(float(road.heading(traj.s_at(t))), abs=1e-6)
+
+
+def test_lead_brake_ego_slows_behind_the_lead_car():
+    spec, info = make_planning_scene(0, 3, "lead_brake")
+    p = info["params"]
+    traj = spec.trajectory
+    lead = next(m for m in spec.movers if isinstance(m, ProfileMover))
+    v = info["ego_speed_mps"]
+    first = info["anchor_frames"][0] * 0.1
+    assert p["lead_brake_t_s"] <= first < p["ego_brake_t_s"]  # at t0 the lead brakes; the ego has not reacted yet
+    tr = _relative(spec, info["anchor_frames"][0])
+    past_speed = np.linalg.norm(np.diff(tr["xy"][:11], axis=0), axis=1) / 0.1
+    np.testing.assert_allclose(past_speed, v, rtol=1e-6)
+    fut_speed = np.linalg.norm(np.diff(tr["xy"][10:], axis=0), axis=1) / 0.1
+    assert fut_speed[-1] < 0.05 and fut_speed.min() < v - 5  # the ego decelerates to a stop
+    assert np.all(np.diff(fut_speed) < 1e-6)  # and only decelerates
+    for t in np.linspace(0.0, 6.5, 66):  # never closer than 1.5 m bumper to bumper
+        gap = lead.s_at(t) - traj.s_at(t) - EGO_FRONT_M - lead.box.size[0] / 2
+        assert gap >= 1.5 - 1e-9
+        assert lead.box_at(spec.road, t).tex["brake"] == (t >= p["lead_brake_t_s"])
+    final_gap = lead.s_at(6.5) - traj.s_at(6.5) - EGO_FRONT_M - lead.box.size[0] / 2
+    assert final_gap == pytest.approx(p["stop_clearance_m"], abs=0.05)
+
+
+def test_obstacle_ego_stops_or_changes_lane_before_the_barrier():
+    kinds = {}
+    for i in range(4, 60, 5):  # the obstacle scenes of a set; 2-lane roads stop, 4-lane roads change lane
+        spec, info = make_planning_scene(0, i, "obstacle")
+        kinds.setdefault(info["params"]["maneuver"], (spec, info))
+        if len(kinds) == 2:
+            break
+    assert set(kinds) == {"stop", "lane_change"}
+    for maneuver, (spec, info) in kinds.items():
+        p, traj = info["params"], spec.trajectory
+        barrier = next(b for b in spec.boxes if b.kind == "barrier")
+        l0 = spec.road.lane_center(info["ego_lane"])
+        assert float(spec.road.to_road_coords(np.array(barrier.center[0]), np.array(barrier.center[1]))[1]) == \
+            pytest.approx(l0, abs=1e-9)
+        tr = _relative(spec, info["anchor_frames"][0])
+        assert np.abs(tr["yaw"][:11]).max() < 1e-9 and np.abs(tr["xy"][:11, 1]).max() < 1e-6
+        if maneuver == "stop":
+            face = p["barrier_s"] - barrier.size[0] / 2
+            assert face - (traj.s_at(6.5) + EGO_FRONT_M) == pytest.approx(p["stop_clearance_m"], abs=0.05)
+            assert traj.speed_at(6.5) < 1e-6
+        else:
+            assert traj.lateral_at(0.0) == l0
+            assert traj.lateral_at(6.5) == pytest.approx(p["target_lateral_m"], abs=1e-9)
+            assert abs(tr["xy"][-1, 1]) > 3.0  # one lane width sideways within 5 s
+
+
+def test_cruise_is_plain_constant_speed():
+    spec, info = make_planning_scene(0, 0, "cruise")
+    tr = _relative(spec, info["anchor_frames"][0])
+    speed = np.linalg.norm(np.diff(tr["xy"], axis=0), axis=1) / 0.1
+    np.testing.assert_allclose(speed, info["ego_speed_mps"] * speed / speed, rtol=2e-3)  # off-centre on an arc: 1 - kappa l
+
+
+def test_scenarios_are_deterministic_by_seed():
+    a, ia = make_planning_scene(5, 3, "lead_brake")
+    b, ib = make_planning_scene(5, 3, "lead_brake")
+    c, ic = make_planning_scene(6, 3, "lead_brake")
+    assert ia == ib and ia != ic
+    np.testing.assert_array_equal(a.trajectory.s, b.trajectory.s)
+    assert [x.center for x in a.boxes] == [x.center for x in b.boxes]
+    assert [x.center for x in a.boxes] != [x.center for x in c.boxes]
+    assert [scenario_of(i) for i in range(7)] == list(PLANNING_SCENARIOS) + ["cruise", "curve_left"]
+    assert anchor_frames(66) == list(range(10, 16)) and anchor_frames(61) == [10]
+    with pytest.raises(TritoolError):
+        make_planning_scene(0, 0, "cruise", n_frames=60)
+
+
+def test_brake_lights_show_in_the_tele_camera():
+    spec, info = make_planning_scene(0, 3, "lead_brake")
+    lead = next(m for m in spec.movers if isinstance(m, ProfileMover))
+    only = spec.with_objects([], [lead])
+    cam = camera_spec("CAM_FRONT_TELE")
+    t_b = info["params"]["lead_brake_t_s"]
+
+    def glowing(t):  # lit brake-light pixels: R >= 240 with little green, out of reach of any shaded paint
+        rgb = render_camera(only, cam, only.base_timestamp_ns + int(round(t * 1e9)), (64, 96))[0].astype(int)
+        return int(((rgb[..., 0] >= 240) & (rgb[..., 1] < 80)).sum())
+
+    assert glowing(t_b - 0.05) == 0 and glowing(t_b + 0.05) >= 10
+
+
+def test_planning_set_is_byte_identical_and_labelled(tmp_path):
+    cfg = PlanningDataConfig(scenes=2, seed=3, frames=61, image_hw=(16, 24), cameras=("CAM_FRONT_WIDE",))
+
+    def tree(root):
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    s1 = write_planning_data(tmp_path / "a", cfg, workers=1)
+    write_planning_data(tmp_path / "b", cfg, workers=1)
+    assert tree(tmp_path / "a") == tree(tmp_path / "b")
+    assert s1["images"] == 2 * 61 and s1["scenario_counts"]["cruise"] == 1 and s1["scenario_counts"]["curve_left"] == 1
+    doc = read_scenarios(tmp_path / "a")
+    assert [(s["name"], s["scenario"]) for s in doc["scenes"]] == [("plan-0000", "cruise"), ("plan-0001", "curve_left")]
+    assert doc["config"]["seed"] == 3 and doc["scenes"][1]["anchor_frames"] == [10]
+    scene_table = json.loads((tmp_path / "a" / "nuscenes" / "v1.0-synthetic" / "scene.json").read_text())
+    assert [t["description"].split("planning scenario ")[1] for t in scene_table] == ["cruise", "curve_left"]
+    write_planning_data(tmp_path / "a", PlanningDataConfig(scenes=1, seed=4, frames=61, image_hw=(16, 24),
+                                                           cameras=("CAM_FRONT_WIDE",)), workers=1)
+    assert [s["name"] for s in read_scenarios(tmp_path / "a")["scenes"]] == ["plan-0000"]  # replaced, not mixed
+    assert len(list((tmp_path / "a" / "nuscenes" / "samples" / "CAM_FRONT_WIDE").iterdir())) == 61
+    with pytest.raises(TritoolError):
+        PlanningDataConfig(frames=60).check()
+    (tmp_path / "a" / "scenarios.json").write_text("{}")
+    with pytest.raises(TritoolError, match="scenarios.json"):
+        read_scenarios(tmp_path / "a")
+
+
+def test_front_cameras_are_the_default_planning_rig():
+    assert PlanningDataConfig().cameras == FRONT_CAMERAS
