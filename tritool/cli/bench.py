@@ -1,4 +1,5 @@
-"""`tritool bench prefill`: the paper's inference-time scaling study on this machine."""
+"""`tritool bench prefill` (the paper's Fig. 4 inference-time study) and `tritool bench policy` (its Table 2
+planning question) on this machine."""
 
 from __future__ import annotations
 
@@ -49,3 +50,62 @@ def prefill_cmd(
             png = out_file.with_suffix(".png")
             bar_chart(res, png)
             console.print(f"wrote {out_file} and {png}")
+
+
+@bench_app.command("policy")
+def policy_cmd(
+    work: Path = typer.Option(Path("runs/bench-policy"), help="Work folder: planning scenes, shards, autoencoder, "
+                                                              "token cache (reused only when their inputs match)."),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="JSON result (default WORK/policy.json; .md table "
+                                                                 "and .png figure beside it)."),
+    quick: bool = typer.Option(False, "--quick", help="CI smoke size (a minute; numbers mean nothing)."),
+    scenes: Optional[int] = typer.Option(None, help="Planning scenes (default 60)."),
+    heldout: Optional[int] = typer.Option(None, help="Held-out scenes, the last of the set (default 20)."),
+    seeds: Optional[str] = typer.Option(None, help="Policy seeds (default 0,1,2)."),
+    steps: Optional[int] = typer.Option(None, help="Policy training steps (default 300)."),
+    ae_steps: Optional[int] = typer.Option(None, help="Autoencoder fit steps (default 1200)."),
+    variants: Optional[str] = typer.Option(None, help="Subset of past,patch-160,tri-8-8-8,tri-8-8-8-half,"
+                                                      "tri-4-6-6,tri-4-6-6-half,flex-180."),
+    grid: Optional[str] = typer.Option(None, help="Triplane grid Sx,Sy,Sz (default 48,48,24; 96,96,48 = the paper's)."),
+    dim: Optional[int] = typer.Option(None, help="Policy width (default 64)."),
+    layers: Optional[int] = typer.Option(None, help="Policy decoder layers (default 2)."),
+    threads: Optional[int] = typer.Option(None, help="torch threads (1 is fastest on a busy 2-core machine)."),
+    workers: Optional[int] = typer.Option(None, help="Processes rendering the planning scenes."),
+):
+    """Train the same small autoregressive policy on past-only / patch / triplane / Flex tokens; score held-out scenes."""
+    from tritool.bench.policy import PolicyBenchConfig, run_policy_bench, table_rows, write_outputs
+    from tritool.errors import TritoolError
+
+    with user_errors():
+        cfg = PolicyBenchConfig.quick(work) if quick else PolicyBenchConfig(work=work)
+        for name, value in (("scenes", scenes), ("heldout", heldout), ("steps", steps), ("ae_steps", ae_steps),
+                            ("dim", dim), ("layers", layers), ("threads", threads), ("workers", workers)):
+            if value is not None:
+                if name not in ("threads", "workers") and value < 1:
+                    raise TritoolError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+                setattr(cfg, name, value)
+        try:
+            if seeds:
+                cfg.seeds = tuple(int(s) for s in split_list(seeds))
+            if grid:
+                cfg.grid = tuple(int(g) for g in split_list(grid))
+        except ValueError:
+            raise TritoolError("--seeds and --grid take comma-separated integers") from None
+        if grid and len(cfg.grid) != 3:
+            raise TritoolError(f"--grid needs three sizes Sx,Sy,Sz, got {grid!r}")
+        if variants:
+            cfg.variants = tuple(split_list(variants))
+        res = run_policy_bench(cfg, log=lambda m: console.print(m, highlight=False, markup=False))
+        k = cfg.samples
+        for group in ("all", "vision"):
+            t = Table(title=f"held-out scenes ({group}), mean ± std over seeds {list(cfg.seeds)}")
+            for col in ("variant", "tokens/step", f"minADE{k}@1s", f"minADE{k}@3s", f"minADE{k}@5s", "ADE@5s",
+                        "FDE@5s", "ms/step (vs patch)"):
+                t.add_column(col)
+            for row in table_rows(res, group):
+                t.add_row(*row)
+            out.print(t)
+        paths = write_outputs(res, out_file or work / "policy.json")
+        console.print(f"trained on {len(res['scenes']['trained'])} scenes, scored {len(res['scenes']['scored'])} "
+                      f"held-out scenes; wall {res['wall_s']:.0f} s, CPU {res['cpu_s']:.0f} s; wrote "
+                      f"{paths['json']}, {paths['table']}, {paths['figure']}")

@@ -1,0 +1,503 @@
+"""`tritool bench policy`: do the tokens drive? The paper's Table 2 question on held-out planning scenes.
+
+One small autoregressive LLaMA-style Transformer (the decoder of `bench prefill`, tritool/bench/policy_model.py)
+predicts the next 5 s of ego trajectory (10 tokens of 0.5 s, decoded to 10 Hz) from the last 1 s of ego
+trajectory plus one timestep of sensor tokens from the 4 front cameras, with the sensor tokens being
+
+- `past`: none (past trajectory only);
+- `patch-160`: the trained autoencoder's image encoder, each feature map pooled to 160 tokens (10 x 16);
+- `tri-8-8-8`, `tri-8-8-8-half`, `tri-4-6-6`, `tri-4-6-6-half`: triplane tokens of the same autoencoder,
+  full or halfplane; the names are the paper's patch sizes on its 96x96x48 grid, and on a smaller grid the
+  patch is scaled by the same factor (48x48x24: (4,4,4) and (2,3,3)), so every variant has the paper's
+  token count (288 / 180 / 704 / 416 per timestep) and each token covers the same share of the planes;
+- `flex-180`: Flex scene tokens (Yang et al. 2025) at the (8,8,8)-halfplane count, trained end to end with the
+  policy on the (frozen, precomputed) 160 image tokens per camera.
+
+Same steps, batches, data and seeds for every variant. The autoencoder and every policy train only on the
+training scenes; all numbers are on held-out scenes, listed with the trained ones in the output. Timing:
+tokenizer (image encoder + lifting, or encoder + pooling, then the policy's sensor adapter) and prefill
+(the decoder over sensor tokens + past token), batch 1, medians, in one process, as ratios to patch-160.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import resource
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from tritool.bench.harness import machine, time_median
+from tritool.bench.prefill import DecoderSize
+from tritool.errors import TritoolError
+
+PAPER_GRID = (96, 96, 48)
+PAPER_PATCHES = {"8-8-8": (8, 8, 8), "4-6-6": (4, 6, 6)}
+VARIANTS = ("past", "patch-160", "tri-8-8-8", "tri-8-8-8-half", "tri-4-6-6", "tri-4-6-6-half", "flex-180")
+HORIZONS_S = (1.0, 3.0, 5.0)
+GROUPS_FIXED = ("all", "vision", "cruise")
+
+
+@dataclass
+class PolicyBenchConfig:
+    work: Path = Path("runs/bench-policy")
+    scenes: int = 60
+    heldout: int = 20  # the last scenes of the set (the five scenarios in turn, so balanced when a multiple of 5)
+    data_seed: int = 0
+    frames: int = 66
+    image_hw: tuple[int, int] = (64, 96)
+    grid: tuple[int, int, int] = (48, 48, 24)
+    ae_steps: int = 1200
+    ae_overrides: list[str] = field(default_factory=list)
+    variants: tuple[str, ...] = VARIANTS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    steps: int = 300
+    batch: int = 16
+    lr: float = 1e-3
+    dim: int = 64
+    layers: int = 2
+    heads: int = 4
+    ffn: int = 172
+    flex_layers: int = 2
+    samples: int = 6  # K of minADE_K
+    temperature: float = 1.0
+    timing_repeats: int = 5
+    workers: int | None = None  # scene rendering processes
+    threads: int | None = None  # torch threads (None: leave as is)
+
+    @classmethod
+    def quick(cls, work: Path) -> "PolicyBenchConfig":
+        """CI size: 2 scenes (one held out), 1 anchor each, tiny images, a few steps (a smoke test)."""
+        return cls(work=work, scenes=2, heldout=1, frames=61, image_hw=(24, 40), ae_steps=2, seeds=(0,), steps=2,
+                   batch=2, timing_repeats=1, ae_overrides=["image_hw=[24,40]", "train.rays_per_step=256"])
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["work"] = str(self.work)
+        return json.loads(json.dumps(d))
+
+
+def triplane_patch(paper_name: str, grid: tuple[int, int, int]) -> tuple[int, int, int]:
+    """The patch on `grid` that covers the same share of each plane as the paper's patch on 96x96x48."""
+    scale = [P / g for P, g in zip(PAPER_GRID, grid)]
+    if len(set(scale)) != 1 or scale[0] < 1:
+        raise TritoolError(f"grid {grid} is not 96x96x48 scaled down by one factor; the paper's patch sizes "
+                           f"cannot be mapped onto it")
+    out = []
+    for p in PAPER_PATCHES[paper_name]:
+        q = p / scale[0]
+        if q != int(q) or q < 1:
+            raise TritoolError(f"paper patch {paper_name} scaled by 1/{scale[0]:g} is not whole on grid {grid}")
+        out.append(int(q))
+    return tuple(out)
+
+
+def variant_spec(name: str, cfg: PolicyBenchConfig) -> dict:
+    from tritool.tokens.budget import token_budget
+
+    if name not in VARIANTS:
+        raise TritoolError(f"unknown policy variant {name!r}; have {', '.join(VARIANTS)}")
+    if name == "past":
+        return {"kind": "none", "tokens": 0}
+    if name == "patch-160":
+        return {"kind": "patch", "tokens": 160 * 4}
+    if name.startswith("tri-"):
+        paper = name[4:9]
+        half = name.endswith("-half")
+        patch = triplane_patch(paper, cfg.grid)
+        n = token_budget(cfg.grid, patch, halfplane=half, cams=4)["per_timestep"]
+        return {"kind": "triplane", "paper_patch": list(PAPER_PATCHES[paper]), "patch": list(patch), "halfplane": half,
+                "tokens": n}
+    if name == "flex-180":
+        n = token_budget(cfg.grid, triplane_patch("8-8-8", cfg.grid), halfplane=True, cams=4)["per_timestep"]
+        return {"kind": "flex", "tokens": n, "encoder_layers": cfg.flex_layers}
+    raise TritoolError(f"unknown policy variant {name!r}; have {', '.join(VARIANTS)}")
+
+
+# ----------------------------------------------------------------------------------------- data
+class Samples:
+    """Anchor samples in memory: sensor inputs (normalised with training statistics), past, targets."""
+
+    def __init__(self, doc: dict, train_scenes: list[str], tokenizer):
+        from tritool.bench.policy_model import past_features
+        from tritool.bench.trajectory_tokens import speed_at_t0
+
+        self.doc = doc
+        scenes = doc["scene"]
+        self.train_idx = torch.tensor([i for i, s in enumerate(scenes) if s in train_scenes], dtype=torch.long)
+        self.test_idx = torch.tensor([i for i, s in enumerate(scenes) if s not in train_scenes], dtype=torch.long)
+        if not len(self.train_idx) or not len(self.test_idx):
+            raise TritoolError("the policy benchmark needs anchors in both trained and held-out scenes")
+        xy, yaw = doc["xy"].double().numpy(), doc["yaw"].double().numpy()
+        P = 10
+        self.past_xy, self.past_yaw = torch.from_numpy(xy[:, : P + 1]), torch.from_numpy(yaw[:, : P + 1])
+        self.future = xy[:, P + 1:]
+        self.v0 = np.array([speed_at_t0(p) for p in xy[:, : P + 1]])
+        self.tokens = torch.from_numpy(np.stack([tokenizer.encode(f, v) for f, v in zip(self.future, self.v0)]))
+        self.past = past_features(self.past_xy.float(), self.past_yaw.float(), torch.from_numpy(self.v0).float())
+        tr = self.train_idx
+        # per-channel statistics of the training anchors (the same treatment for every sensor input)
+        self.patch = _normalise(doc["patch"].float(), tr, dims=(0, 1))
+        self.planes = tuple(_normalise_planes(doc[f"planes_{p}"].float(), tr) for p in ("xy", "xz", "yz"))
+        # the same statistics with the planes: one mean/std per channel over all three planes' cells
+        self.scenario = doc["scenario"]
+
+    def sensor(self, kind: str, idx: torch.Tensor):
+        if kind == "none":
+            return None
+        if kind in ("patch", "flex"):
+            return self.patch[idx]
+        return tuple(p[idx] for p in self.planes)
+
+
+def _normalise(x: torch.Tensor, train_idx: torch.Tensor, dims) -> torch.Tensor:
+    ref = x[train_idx]
+    mean = ref.mean(dim=dims, keepdim=True)
+    std = ref.std(dim=dims, keepdim=True).clamp_min(1e-4)
+    return (x - mean) / std
+
+
+def _normalise_planes(x: torch.Tensor, train_idx: torch.Tensor) -> torch.Tensor:
+    return _normalise(x, train_idx, dims=(0, 2, 3))
+
+
+def build_policy(name: str, cfg: PolicyBenchConfig, doc: dict, tokenizer):
+    from tritool.bench.policy_model import (PAST_FEATURES, FlexSensor, NoSensor, PatchSensor, Policy,
+                                            TriplaneSensor)
+    from tritool.tokens.patchify import TokenLayout
+
+    spec = variant_spec(name, cfg)
+    size = DecoderSize(cfg.dim, cfg.layers, cfg.heads, cfg.ffn)
+    C = int(doc["patch"].shape[-1])
+    n_cams = len(doc["cameras"])
+    if spec["kind"] == "none":
+        sensor = NoSensor(cfg.dim)
+    elif spec["kind"] == "patch":
+        sensor = PatchSensor(C, int(doc["patch"].shape[1]), cfg.dim)
+    elif spec["kind"] == "triplane":
+        layout = TokenLayout(tuple(doc["grid"]), tuple(spec["patch"]), spec["halfplane"], int(doc["feat_dim"]))
+        sensor = TriplaneSensor(layout, cfg.dim)
+    else:
+        sensor = FlexSensor(C, n_cams, int(doc["patch"].shape[1]) // n_cams, spec["tokens"],
+                            DecoderSize(cfg.dim, cfg.flex_layers, cfg.heads, cfg.ffn))
+    past_dim = PAST_FEATURES * 11 + 1
+    return Policy(sensor, size, past_dim, tokenizer.vocab, tokenizer.n_tokens), spec
+
+
+def train_policy(model, data: Samples, kind: str, cfg: PolicyBenchConfig, seed: int) -> dict:
+    """AdamW, warm-up + cosine, `cfg.steps` steps of `cfg.batch` training anchors in a seeded epoch order."""
+    from tritool.bench.policy_model import lr_at
+
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=0.01)
+    g = torch.Generator().manual_seed(int(seed) * 7919 + 17)
+    n = len(data.train_idx)
+    order = torch.empty(0, dtype=torch.long)
+    losses = []
+    t0 = time.perf_counter()
+    model.train()
+    for step in range(cfg.steps):
+        if len(order) < cfg.batch:
+            order = torch.cat([order, torch.randperm(n, generator=g)])
+        idx = data.train_idx[order[: cfg.batch]]
+        order = order[cfg.batch:]
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, cfg.steps, cfg.lr, max(1, cfg.steps // 10))
+        loss = model.loss(data.sensor(kind, idx), data.past[idx], data.tokens[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        losses.append(float(loss.detach()))
+    model.eval()
+    tail = losses[-max(1, len(losses) // 10):]
+    return {"train_s": time.perf_counter() - t0, "final_loss": float(np.mean(tail)), "first_loss": losses[0]}
+
+
+def evaluate_policy(model, data: Samples, kind: str, cfg: PolicyBenchConfig, tokenizer, seed: int) -> dict:
+    """Greedy and K sampled trajectories for every held-out anchor -> per-anchor errors."""
+    from tritool.bench.trajectory_tokens import displacement_errors
+
+    g = torch.Generator().manual_seed(int(seed) * 104729 + 3)
+    greedy, samples = [], []
+    idx_all = data.test_idx
+    for chunk in idx_all.split(32):
+        gt, st = model.generate(data.sensor(kind, chunk), data.past[chunk], cfg.samples, g, cfg.temperature)
+        greedy.append(gt.numpy())
+        samples.append(st.numpy())
+    greedy, samples = np.concatenate(greedy), np.concatenate(samples)
+    v0 = data.v0[idx_all.numpy()]
+    pred = tokenizer.decode(greedy, v0)[:, None]  # (N, 1, S, 2)
+    pred_k = tokenizer.decode(samples, v0[:, None])  # (N, K, S, 2)
+    gt = data.future[idx_all.numpy()]
+    return {"single": displacement_errors(pred, gt, HORIZONS_S), "min_k": displacement_errors(pred_k, gt, HORIZONS_S)}
+
+
+def group_metrics(errors: dict, scenarios: list[str]) -> dict:
+    """Per-anchor errors -> means per group (all, vision-dependent scenarios, each scenario)."""
+    from tritool.data.synthetic.scenarios import PLANNING_SCENARIOS, VISION_SCENARIOS
+
+    sc = np.asarray(scenarios)
+    groups = {"all": np.ones(len(sc), bool), "vision": np.isin(sc, VISION_SCENARIOS)}
+    for s in PLANNING_SCENARIOS:
+        groups[s] = sc == s
+    out = {}
+    for gname, m in groups.items():
+        if not m.any():
+            continue
+        out[gname] = {"n": int(m.sum())}
+        for h in errors["single"]:
+            e1, ek = errors["single"][h], errors["min_k"][h]
+            out[gname][h] = {"ade": float(e1["ade"][m].mean()), "fde": float(e1["fde"][m].mean()),
+                             "min_ade": float(ek["ade"][m].mean()), "min_fde": float(ek["fde"][m].mean())}
+    return out
+
+
+def summarise(per_seed: dict) -> dict:
+    """{seed: group metrics} -> {group: {h: {metric: [mean, std]}}} over seeds (std with ddof=0 for 1 seed)."""
+    seeds = list(per_seed)
+    first = per_seed[seeds[0]]
+    out = {}
+    for gname, g in first.items():
+        out[gname] = {"n": g["n"]}
+        for h, metrics in g.items():
+            if h == "n":
+                continue
+            out[gname][h] = {}
+            for m in metrics:
+                vals = np.array([per_seed[s][gname][h][m] for s in seeds])
+                out[gname][h][m] = [float(vals.mean()), float(vals.std(ddof=1) if len(vals) > 1 else 0.0)]
+    return out
+
+
+# ----------------------------------------------------------------------------------------- timing
+def time_variants(models: dict, specs: dict, ckpt: Path, doc: dict, data: Samples, cfg: PolicyBenchConfig) -> dict:
+    """Per variant at batch 1: tokenizer = image encoder (+ lifting for triplanes, + pooling for patches) + the
+    policy's sensor adapter; prefill = the decoder over sensor + past tokens. Medians of cfg.timing_repeats."""
+    from tritool.bench.policy_data import patch_tokens
+    from tritool.data.dataset import FrameDataset
+    from tritool.engine.train import load_model
+
+    ae, mcfg, _ = load_model(ckpt, "cpu")
+    i = int(data.test_idx[0])
+    ds = FrameDataset(Path(doc["shards"]), split="all", cameras="all", image_hw=tuple(mcfg.model.image_hw),
+                      scenes=[doc["scene"][i]])
+    item = next(ds[j] for j, r in enumerate(ds.refs) if r.frame_index == doc["frame_index"][i])
+    imgs, K, T = item["images"][None], item["K"][None], item["T_ego_cam"][None]
+    reps, warm = cfg.timing_repeats, 1
+    with torch.no_grad():
+        enc = {
+            "none": 0.0,
+            "triplane": time_median(lambda: ae.encode(imgs, K, T), reps, warm)["median_s"],
+            "patch": time_median(lambda: patch_tokens(ae.encoder(item["images"])), reps, warm)["median_s"],
+        }
+        enc["flex"] = enc["patch"]
+        out = {}
+        idx = data.test_idx[:1]
+        for name, model in models.items():
+            kind = specs[name]["kind"]
+            x, past = data.sensor(kind, idx), data.past[idx]
+            adapter = 0.0 if kind == "none" else time_median(lambda: model.sensor(x), reps, warm)["median_s"]
+            total = time_median(lambda: model.prefill(x, past), reps, warm)["median_s"]
+            tok = enc[kind] + adapter
+            out[name] = {"tokenizer_ms": 1e3 * tok, "prefill_ms": 1e3 * max(total - adapter, 0.0),
+                         "total_ms": 1e3 * (tok + max(total - adapter, 0.0)),
+                         "sequence": specs[name]["tokens"] + 1}
+    base = out.get("patch-160", {}).get("total_ms")
+    for v in out.values():
+        v["ratio_vs_patch"] = v["total_ms"] / base if base else None
+    return out
+
+
+# ----------------------------------------------------------------------------------------- the run
+def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print) -> dict:
+    from tritool.bench.policy_data import (encode_anchors, ensure_autoencoder, ensure_planning_data, ensure_shards,
+                                           fingerprint)
+    from tritool.bench.trajectory_tokens import TrajectoryTokenizer, displacement_errors
+    from tritool.data.synthetic.planning import PlanningDataConfig
+    from tritool.engine.config import get_fit_preset, override_fit
+
+    for v in cfg.variants:
+        variant_spec(v, cfg)  # bad names / patch sizes fail before any work
+    if not 1 <= cfg.heldout < cfg.scenes:
+        raise TritoolError(f"--heldout must be between 1 and scenes - 1 ({cfg.scenes - 1}), got {cfg.heldout}")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t_start = time.perf_counter()
+    stages = {}
+    work = Path(cfg.work)
+    work.mkdir(parents=True, exist_ok=True)
+
+    t = time.perf_counter()
+    pcfg = PlanningDataConfig(scenes=cfg.scenes, seed=cfg.data_seed, frames=cfg.frames, image_hw=tuple(cfg.image_hw))
+    data_dir, scen = ensure_planning_data(work, pcfg, cfg.workers, log)
+    stages["scenes_s"] = time.perf_counter() - t
+    names = [s["name"] for s in scen["scenes"]]
+    heldout = names[-cfg.heldout:]
+    train_scenes = names[: -cfg.heldout]
+
+    t = time.perf_counter()
+    h_data = data_dir.name.split("-", 1)[1]
+    shards = ensure_shards(data_dir, work / f"shards-{fingerprint([h_data, heldout])}", heldout, log)
+    stages["ingest_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    over = [f"grid.sx={cfg.grid[0]}", f"grid.sy={cfg.grid[1]}", f"grid.sz={cfg.grid[2]}",
+            f"grid.inner_extent_xy={36.0 if cfg.grid[0] >= 48 else 24.0}", f"train.steps={cfg.ae_steps}",
+            f"train.val_scenes={json.dumps(heldout)}", "train.checkpoint_every=100000", "train.log_every=50",
+            *cfg.ae_overrides]
+    fit_cfg = override_fit(get_fit_preset("cpu-small"), over)
+    from tritool.engine.config import fit_config_to_dict
+
+    run = work / f"ae-{fingerprint([h_data, fit_config_to_dict(fit_cfg)])}"
+    ckpt = ensure_autoencoder(shards, run, fit_cfg, heldout, log)
+    stages["autoencoder_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    doc = encode_anchors(ckpt, shards, scen["scenes"], work / f"tokens-{run.name[3:]}.pt", log)
+    doc["shards"] = str(shards)
+    stages["encode_s"] = time.perf_counter() - t
+
+    tokenizer = TrajectoryTokenizer()
+    data = Samples(doc, train_scenes, tokenizer)
+    scored = [doc["scenario"][i] for i in data.test_idx.tolist()]
+    floor = displacement_errors(tokenizer.decode(data.tokens[data.test_idx].numpy(), data.v0[data.test_idx.numpy()])[:, None],
+                                data.future[data.test_idx.numpy()], HORIZONS_S)
+    results: dict = {}
+    models: dict = {}
+    specs: dict = {}
+    t = time.perf_counter()
+    for name in cfg.variants:
+        per_seed, train_info = {}, {}
+        for seed in cfg.seeds:
+            torch.manual_seed(seed)
+            model, spec = build_policy(name, cfg, doc, tokenizer)
+            info = train_policy(model, data, spec["kind"], cfg, seed)
+            errors = evaluate_policy(model, data, spec["kind"], cfg, tokenizer, seed)
+            per_seed[seed] = group_metrics(errors, scored)
+            train_info[seed] = info
+            log(f"policy {name} seed {seed}: loss {info['first_loss']:.2f} -> {info['final_loss']:.2f} in "
+                f"{info['train_s']:.0f} s; held-out minADE_{cfg.samples}@5s {per_seed[seed]['all']['5s']['min_ade']:.2f} m, "
+                f"ADE@5s {per_seed[seed]['all']['5s']['ade']:.2f} m")
+            if seed == cfg.seeds[0]:
+                models[name], specs[name] = model, spec
+        results[name] = {**spec, "params": sum(p.numel() for p in models[name].parameters()),
+                         "seeds": {str(s): {"metrics": per_seed[s], **train_info[s]} for s in cfg.seeds},
+                         "summary": summarise(per_seed)}
+    stages["policies_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    timing = time_variants(models, specs, ckpt, doc, data, cfg)
+    for name in results:
+        results[name]["timing"] = timing[name]
+    stages["timing_s"] = time.perf_counter() - t
+    usage = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {
+        "benchmark": "policy",
+        "config": cfg.to_dict(),
+        "machine": machine(),
+        "scenes": {"trained": train_scenes, "scored": heldout,
+                   "scenario_of": {s["name"]: s["scenario"] for s in scen["scenes"]},
+                   "autoencoder_trained_on": json.loads((run / "config.json").read_text()).get("train_scenes")},
+        "anchors": {"trained": int(len(data.train_idx)), "scored": int(len(data.test_idx)),
+                    "scored_by_scenario": {s: scored.count(s) for s in sorted(set(scored))}},
+        "paths": {"data": str(data_dir), "shards": str(shards), "autoencoder": str(ckpt)},
+        "tokenizer_floor": group_metrics({"single": floor, "min_k": floor}, scored),
+        "definitions": {
+            "ADE@T / FDE@T": "greedy (argmax) trajectory: mean / final L2 over the 10 Hz waypoints up to T",
+            "minADE_K@T": f"best of K={cfg.samples} trajectories sampled token by token from the policy's softmax "
+                          f"(temperature {cfg.temperature}), per horizon",
+            "tokens": "sensor tokens per timestep (4 front cameras); the decoder also reads 1 past token",
+            "vision": "curve_left, curve_right, lead_brake, obstacle scenes",
+            "spread": "mean and sample standard deviation over the seeds",
+        },
+        "variants": results,
+        "stages_s": stages,
+        "wall_s": time.perf_counter() - t_start,
+        "cpu_s": sum(u.ru_utime + u.ru_stime for u in usage),
+    }
+
+
+# ----------------------------------------------------------------------------------------- reporting
+def _pm(v) -> str:
+    return f"{v[0]:.2f} ± {v[1]:.2f}"
+
+
+def table_rows(result: dict, group: str = "all") -> list[list[str]]:
+    """Rows of the paper-style table: variant, tokens/timestep, minADE_K @1/3/5 s, ADE/FDE @5 s, time per step."""
+    rows = []
+    for name, r in result["variants"].items():
+        s = r["summary"].get(group)
+        if s is None:
+            continue
+        tm = r.get("timing", {})
+        ratio = tm.get("ratio_vs_patch")
+        rows.append([name, str(r["tokens"]), _pm(s["1s"]["min_ade"]), _pm(s["3s"]["min_ade"]), _pm(s["5s"]["min_ade"]),
+                     _pm(s["5s"]["ade"]), _pm(s["5s"]["fde"]),
+                     f"{tm.get('total_ms', float('nan')):.1f}" + (f" ({ratio:.2f})" if ratio else "")])
+    return rows
+
+
+TABLE_HEADER = ["variant", "tokens/step", "minADE6@1s", "minADE6@3s", "minADE6@5s", "ADE@5s", "FDE@5s",
+                "ms/step (vs patch)"]
+
+
+def markdown_table(result: dict, group: str = "all") -> str:
+    k = result["config"]["samples"]
+    head = [h.replace("6", str(k)) if h.startswith("minADE") else h for h in TABLE_HEADER]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in table_rows(result, group)]
+    return "\n".join(lines)
+
+
+def figure(result: dict, path) -> None:
+    """PNG like the paper's Table 2 (+ Fig. 4's time axis): minADE_K at 1/3/5 s per variant on all held-out
+    scenes and on the vision-dependent ones (error bars: std over seeds), and time per step vs tokens."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result["variants"])
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    width = 0.8 / len(HORIZONS_S)
+    for ax, group in zip(axes[:2], ("all", "vision")):
+        for hi, h in enumerate(HORIZONS_S):
+            key = f"{h:g}s"
+            vals = [result["variants"][n]["summary"].get(group, {}).get(key, {}).get("min_ade", [np.nan, 0]) for n in names]
+            ax.bar(np.arange(len(names)) + hi * width, [v[0] for v in vals], width, yerr=[v[1] for v in vals],
+                   capsize=2, label=f"@{key}")
+        ax.set_xticks(np.arange(len(names)) + width, names, rotation=35, ha="right", fontsize=8)
+        ax.set_ylabel(f"minADE_{result['config']['samples']} (m)")
+        n = result["variants"][names[0]]["summary"].get(group, {}).get("n", 0)
+        ax.set_title(f"held-out, {group} ({n} anchors)")
+        ax.legend(fontsize=8)
+    ax = axes[2]
+    for n in names:
+        r = result["variants"][n]
+        ax.scatter(r["tokens"], r["timing"]["total_ms"], s=30)
+        ax.annotate(n, (r["tokens"], r["timing"]["total_ms"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("sensor tokens per timestep")
+    ax.set_ylabel("tokenizer + prefill (ms, batch 1)")
+    ax.set_title(result["machine"].get("gpu", "CPU"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_outputs(result: dict, out_json: Path) -> dict:
+    """JSON + Markdown table (all and vision-dependent scenes) + PNG beside it."""
+    from tritool.atomic import write_bytes_atomic, write_json_atomic
+
+    out_json = Path(out_json)
+    write_json_atomic(out_json, result)
+    md = (f"held-out, all scenarios\n\n{markdown_table(result, 'all')}\n\n"
+          f"held-out, vision-dependent scenarios\n\n{markdown_table(result, 'vision')}\n")
+    write_bytes_atomic(out_json.with_suffix(".md"), md.encode())
+    figure(result, out_json.with_suffix(".png"))
+    return {"json": str(out_json), "table": str(out_json.with_suffix(".md")), "figure": str(out_json.with_suffix(".png"))}
+
+

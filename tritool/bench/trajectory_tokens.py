@@ -1,0 +1,143 @@
+"""Future ego trajectories as discrete tokens (the paper's policy predicts trajectory tokens decoded to 10 Hz
+positions) and the displacement metrics of `tritool bench policy`.
+
+Tokens. The future (future_steps waypoints at dt, ego frame at t0: x forward, y left) is cut into segments of
+`steps_per_token` waypoints. A token is one (acceleration, curvature) pair held over its segment; decoding
+integrates a unicycle from the ego's state at t0 (position 0, heading 0, speed v0) waypoint by waypoint:
+
+    v' = max(v + a dt, 0),  ds = (v + v') / 2 dt,  heading' = heading + kappa ds,
+    p' = p + ds (cos, sin)(heading + kappa ds / 2)
+
+so a token sequence is a trajectory at 10 Hz. Encoding is greedy and closed loop: each segment takes the token
+whose decoded waypoints come closest (sum of squared distances) to the ground truth from the state the
+previous tokens reached, so quantisation errors do not add up. token = accel_index * len(curvatures) + curvature_index.
+
+Metrics (waypoint k of the future is at t0 + (k + 1) dt):
+- ADE@T: mean over the waypoints up to T seconds of the L2 distance; FDE@T: the distance at T.
+- minADE_K@T: the smallest ADE@T among K sampled trajectories (each horizon takes its own minimum, as the
+  paper's formula: min_k (1/T) sum_t ||o_k^t - o^t||), minFDE_K@T likewise (`displacement_errors`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+DEFAULT_ACCELS = tuple(float(a) for a in np.linspace(-8.0, 4.0, 13))  # m/s^2, 1 m/s^2 apart
+DEFAULT_CURVATURES = (-0.05, -0.035, -0.025, -0.018, -0.012, -0.007, -0.003, -0.001, 0.0,
+                      0.001, 0.003, 0.007, 0.012, 0.018, 0.025, 0.035, 0.05)  # 1/m, finer near straight
+
+
+@dataclass(frozen=True)
+class TrajectoryTokenizer:
+    future_steps: int = 50
+    steps_per_token: int = 5
+    dt_s: float = 0.1
+    accels: tuple[float, ...] = DEFAULT_ACCELS
+    curvatures: tuple[float, ...] = DEFAULT_CURVATURES
+    _table: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self):
+        if self.future_steps % self.steps_per_token:
+            raise ValueError(f"future_steps {self.future_steps} is not a multiple of steps_per_token {self.steps_per_token}")
+
+    @property
+    def n_tokens(self) -> int:
+        """Tokens per trajectory."""
+        return self.future_steps // self.steps_per_token
+
+    @property
+    def vocab(self) -> int:
+        return len(self.accels) * len(self.curvatures)
+
+    def token_values(self) -> tuple[np.ndarray, np.ndarray]:
+        """(accel (V,), curvature (V,)) of every token id."""
+        a = np.repeat(np.asarray(self.accels, dtype=np.float64), len(self.curvatures))
+        k = np.tile(np.asarray(self.curvatures, dtype=np.float64), len(self.accels))
+        return a, k
+
+    def rollout(self, state: np.ndarray, accel: np.ndarray, kappa: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """state (..., 4) = x, y, heading, speed; accel, kappa (...,) held for `steps` waypoints.
+
+        Returns (xy (..., steps, 2), final state (..., 4))."""
+        x, y, h, v = (state[..., i].copy() for i in range(4))
+        out = np.empty(state.shape[:-1] + (steps, 2))
+        dt = self.dt_s
+        for j in range(steps):
+            v2 = np.maximum(v + accel * dt, 0.0)
+            ds = 0.5 * (v + v2) * dt
+            mid = h + kappa * ds / 2
+            x = x + ds * np.cos(mid)
+            y = y + ds * np.sin(mid)
+            h = h + kappa * ds
+            v = v2
+            out[..., j, 0], out[..., j, 1] = x, y
+        return out, np.stack([x, y, h, v], -1)
+
+    def decode(self, tokens, v0) -> np.ndarray:
+        """tokens (..., n_tokens) ints, v0 (...,) m/s -> future xy (..., future_steps, 2)."""
+        tokens = np.asarray(tokens, dtype=np.int64)
+        v0 = np.broadcast_to(np.asarray(v0, dtype=np.float64), tokens.shape[:-1])
+        a_all, k_all = self.token_values()
+        state = np.stack([np.zeros_like(v0), np.zeros_like(v0), np.zeros_like(v0), v0], -1)
+        parts = []
+        for i in range(tokens.shape[-1]):
+            xy, state = self.rollout(state, a_all[tokens[..., i]], k_all[tokens[..., i]], self.steps_per_token)
+            parts.append(xy)
+        return np.concatenate(parts, axis=-2)
+
+    def encode(self, future_xy: np.ndarray, v0: float) -> np.ndarray:
+        """future_xy (future_steps, 2) ground truth, v0 m/s -> tokens (n_tokens,) int64 (greedy, closed loop)."""
+        future_xy = np.asarray(future_xy, dtype=np.float64)
+        if future_xy.shape != (self.future_steps, 2):
+            raise ValueError(f"future_xy must be ({self.future_steps}, 2), got {future_xy.shape}")
+        a_all, k_all = self.token_values()
+        # Ties (a stopped ego: every a <= 0 and every curvature give the same waypoints) go to the token
+        # nearest "hold speed, straight"; 1e-9 m^2 per bin never outweighs a real difference.
+        neutral = 1e-9 * (np.abs(a_all) / np.ptp(self.accels) * len(self.accels)
+                          + np.abs(np.searchsorted(np.sort(self.curvatures), k_all) - len(self.curvatures) // 2))
+        state = np.array([0.0, 0.0, 0.0, float(v0)])
+        tokens = np.empty(self.n_tokens, dtype=np.int64)
+        n = self.steps_per_token
+        for i in range(self.n_tokens):
+            cand = np.broadcast_to(state, (self.vocab, 4))
+            xy, finals = self.rollout(cand, a_all, k_all, n)
+            err = ((xy - future_xy[i * n:(i + 1) * n]) ** 2).sum(axis=(-1, -2)) + neutral
+            best = int(np.argmin(err))
+            tokens[i] = best
+            state = finals[best]
+        return tokens
+
+
+def speed_at_t0(past_xy: np.ndarray, dt_s: float = 0.1) -> float:
+    """Speed (m/s) from the last two past waypoints (past_xy (P+1, 2), the last one is t0)."""
+    return float(np.linalg.norm(past_xy[-1] - past_xy[-2]) / dt_s)
+
+
+def horizon_steps(horizons_s, dt_s: float = 0.1) -> list[int]:
+    return [int(round(h / dt_s)) for h in horizons_s]
+
+
+def displacement_errors(pred: np.ndarray, gt: np.ndarray, horizons_s=(1.0, 3.0, 5.0), dt_s: float = 0.1) -> dict:
+    """pred (N, K, S, 2): K trajectories per case (K = 1: a single prediction), gt (N, S, 2) future waypoints
+    (waypoint k at t0 + (k + 1) dt).
+
+    Returns {"1s": {"ade": (N,), "fde": (N,)}, ...}: ADE@T / FDE@T of the best of the K at each horizon on
+    its own (with K = 1 the plain ADE / FDE; with K = 6 minADE_6 / minFDE_6)."""
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    if pred.ndim != 4 or gt.ndim != 3 or pred.shape[0] != gt.shape[0] or pred.shape[2:] != gt.shape[1:]:
+        raise ValueError(f"pred (N, K, S, 2) and gt (N, S, 2) do not fit: {pred.shape} vs {gt.shape}")
+    d = np.linalg.norm(pred - gt[:, None], axis=-1)  # (N, K, S)
+    out = {}
+    for h, n in zip(horizons_s, horizon_steps(horizons_s, dt_s)):
+        if n < 1 or n > d.shape[-1]:
+            raise ValueError(f"horizon {h} s is outside the {d.shape[-1]} future waypoints")
+        out[f"{h:g}s"] = {"ade": d[..., :n].mean(-1).min(1), "fde": d[..., n - 1].min(1)}
+    return out
+
+
+def as_tensor(tokens) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(tokens), dtype=torch.long)
