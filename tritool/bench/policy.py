@@ -51,6 +51,7 @@ class PolicyBenchConfig:
     data_seed: int = 0
     frames: int = 66
     image_hw: tuple[int, int] = (64, 96)
+    cameras: tuple[str, ...] = ("CAM_FRONT_WIDE", "CAM_FRONT_TELE", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
     grid: tuple[int, int, int] = (48, 48, 24)
     ae_steps: int = 1200
     ae_overrides: list[str] = field(default_factory=list)
@@ -72,8 +73,9 @@ class PolicyBenchConfig:
 
     @classmethod
     def quick(cls, work: Path) -> "PolicyBenchConfig":
-        """CI size: 2 scenes (one held out), 1 anchor each, tiny images, a few steps (a smoke test)."""
-        return cls(work=work, scenes=2, heldout=1, frames=61, image_hw=(24, 40), ae_steps=2, seeds=(0,), steps=2,
+        """CI size: 2 scenes (one held out), 1 anchor each, 1 camera, tiny images, a few steps (a smoke test)."""
+        return cls(work=work, scenes=2, heldout=1, frames=61, image_hw=(24, 40), cameras=("CAM_FRONT_WIDE",),
+                   ae_steps=2, seeds=(0,), steps=2,
                    batch=2, timing_repeats=1, ae_overrides=["image_hw=[24,40]", "train.rays_per_step=256"])
 
     def to_dict(self) -> dict:
@@ -105,16 +107,16 @@ def variant_spec(name: str, cfg: PolicyBenchConfig) -> dict:
     if name == "past":
         return {"kind": "none", "tokens": 0}
     if name == "patch-160":
-        return {"kind": "patch", "tokens": 160 * 4}
+        return {"kind": "patch", "tokens": 160 * len(cfg.cameras)}
     if name.startswith("tri-"):
         paper = name[4:9]
         half = name.endswith("-half")
         patch = triplane_patch(paper, cfg.grid)
-        n = token_budget(cfg.grid, patch, halfplane=half, cams=4)["per_timestep"]
+        n = token_budget(cfg.grid, patch, halfplane=half)["per_timestep"]
         return {"kind": "triplane", "paper_patch": list(PAPER_PATCHES[paper]), "patch": list(patch), "halfplane": half,
                 "tokens": n}
     if name == "flex-180":
-        n = token_budget(cfg.grid, triplane_patch("8-8-8", cfg.grid), halfplane=True, cams=4)["per_timestep"]
+        n = token_budget(cfg.grid, triplane_patch("8-8-8", cfg.grid), halfplane=True)["per_timestep"]
         return {"kind": "flex", "tokens": n, "encoder_layers": cfg.flex_layers}
     raise TritoolError(f"unknown policy variant {name!r}; have {', '.join(VARIANTS)}")
 
@@ -333,7 +335,8 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     work.mkdir(parents=True, exist_ok=True)
 
     t = time.perf_counter()
-    pcfg = PlanningDataConfig(scenes=cfg.scenes, seed=cfg.data_seed, frames=cfg.frames, image_hw=tuple(cfg.image_hw))
+    pcfg = PlanningDataConfig(scenes=cfg.scenes, seed=cfg.data_seed, frames=cfg.frames, image_hw=tuple(cfg.image_hw),
+                              cameras=tuple(cfg.cameras))
     data_dir, scen = ensure_planning_data(work, pcfg, cfg.workers, log)
     stages["scenes_s"] = time.perf_counter() - t
     names = [s["name"] for s in scen["scenes"]]
@@ -410,7 +413,7 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
             "ADE@T / FDE@T": "greedy (argmax) trajectory: mean / final L2 over the 10 Hz waypoints up to T",
             "minADE_K@T": f"best of K={cfg.samples} trajectories sampled token by token from the policy's softmax "
                           f"(temperature {cfg.temperature}), per horizon",
-            "tokens": "sensor tokens per timestep (4 front cameras); the decoder also reads 1 past token",
+            "tokens": f"sensor tokens per timestep ({len(cfg.cameras)} cameras); the decoder also reads 1 past token",
             "vision": "curve_left, curve_right, lead_brake, obstacle scenes",
             "spread": "mean and sample standard deviation over the seeds",
         },

@@ -67,7 +67,8 @@ class PatchSensor(nn.Module):
 
 
 class TriplaneSensor(nn.Module):
-    """Triplane (or its planes as a tuple) -> patchify + linear per plane -> (B, L, D)."""
+    """Triplane, its planes as a tuple, or already patchified {plane: (B, L_p, F_p)} (token exports) ->
+    patchify + linear per plane -> (B, L, D)."""
 
     def __init__(self, layout: TokenLayout, dim: int):
         super().__init__()
@@ -75,7 +76,9 @@ class TriplaneSensor(nn.Module):
         self.n_tokens = sum(layout.counts().values())
 
     def forward(self, planes) -> torch.Tensor:
-        return self.tokenizer(planes if isinstance(planes, Triplane) else Triplane(*planes))
+        if isinstance(planes, (Triplane, dict)):
+            return self.tokenizer(planes)
+        return self.tokenizer(Triplane(*planes))
 
 
 class FlexSensor(nn.Module):
