@@ -68,6 +68,7 @@ class PolicyBenchConfig:
     samples: int = 6  # K of minADE_K
     temperature: float = 1.0
     timing_repeats: int = 5
+    reference_decoder: str | None = "tiny"  # also time the prefill with bench prefill's decoder of this size
     workers: int | None = None  # scene rendering processes
     threads: int | None = None  # torch threads (None: leave as is)
 
@@ -309,10 +310,31 @@ def time_variants(models: dict, specs: dict, ckpt: Path, doc: dict, data: Sample
             out[name] = {"tokenizer_ms": 1e3 * tok, "prefill_ms": 1e3 * max(total - adapter, 0.0),
                          "total_ms": 1e3 * (tok + max(total - adapter, 0.0)),
                          "sequence": specs[name]["tokens"] + 1}
-    base = out.get("patch-160", {}).get("total_ms")
-    for v in out.values():
-        v["ratio_vs_patch"] = v["total_ms"] / base if base else None
+            if cfg.reference_decoder:  # the same sequence through a wider decoder (random weights, as bench prefill)
+                ref = _reference_decoder(cfg.reference_decoder)
+                xr = torch.randn(1, specs[name]["tokens"] + 1, ref.blocks[0].qkv.in_features)
+                out[name]["prefill_ref_ms"] = 1e3 * time_median(lambda: ref(xr), reps, warm)["median_s"]
+                out[name]["total_ref_ms"] = 1e3 * tok + out[name]["prefill_ref_ms"]
+    for key in ("total_ms", "total_ref_ms"):
+        base = out.get("patch-160", {}).get(key)
+        for v in out.values():
+            if key in v:
+                v[key.replace("total", "ratio").replace("_ms", "") + "_vs_patch"] = v[key] / base if base else None
     return out
+
+
+_REFERENCE: dict = {}
+
+
+def _reference_decoder(size: str):
+    from tritool.bench.prefill import SIZES, Decoder
+
+    if size not in SIZES:
+        raise TritoolError(f"reference decoder size {size!r} is not one of {', '.join(SIZES)}")
+    if size not in _REFERENCE:
+        torch.manual_seed(0)
+        _REFERENCE[size] = Decoder(SIZES[size]).eval()
+    return _REFERENCE[size]
 
 
 # ----------------------------------------------------------------------------------------- the run
@@ -413,6 +435,9 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
             "ADE@T / FDE@T": "greedy (argmax) trajectory: mean / final L2 over the 10 Hz waypoints up to T",
             "minADE_K@T": f"best of K={cfg.samples} trajectories sampled token by token from the policy's softmax "
                           f"(temperature {cfg.temperature}), per horizon",
+            "ms/step": "tokenizer (encoder + lifting or pooling + the policy's sensor adapter) + prefill (decoder over "
+                       "sensor + past tokens), batch 1, median; 'reference decoder': the prefill through bench "
+                       "prefill's decoder of that size instead (random weights), to show where larger decoders go",
             "tokens": f"sensor tokens per timestep ({len(cfg.cameras)} cameras); the decoder also reads 1 past token",
             "vision": "curve_left, curve_right, lead_brake, obstacle scenes",
             "spread": "mean and sample standard deviation over the seeds",
@@ -430,27 +455,35 @@ def _pm(v) -> str:
 
 
 def table_rows(result: dict, group: str = "all") -> list[list[str]]:
-    """Rows of the paper-style table: variant, tokens/timestep, minADE_K @1/3/5 s, ADE/FDE @5 s, time per step."""
+    """Rows of the paper-style table: variant, tokens/timestep, minADE_K @1/3/5 s, ADE/FDE @5 s, time per step
+    with the policy's decoder and with the reference decoder (both as ratios to patch-160)."""
+    def ms(tm, key, ratio):
+        if key not in tm:
+            return "-"
+        r = tm.get(ratio)
+        return f"{tm[key]:.1f}" + (f" ({r:.2f})" if r else "")
+
     rows = []
     for name, r in result["variants"].items():
         s = r["summary"].get(group)
         if s is None:
             continue
         tm = r.get("timing", {})
-        ratio = tm.get("ratio_vs_patch")
         rows.append([name, str(r["tokens"]), _pm(s["1s"]["min_ade"]), _pm(s["3s"]["min_ade"]), _pm(s["5s"]["min_ade"]),
-                     _pm(s["5s"]["ade"]), _pm(s["5s"]["fde"]),
-                     f"{tm.get('total_ms', float('nan')):.1f}" + (f" ({ratio:.2f})" if ratio else "")])
+                     _pm(s["5s"]["ade"]), _pm(s["5s"]["fde"]), ms(tm, "total_ms", "ratio_vs_patch"),
+                     ms(tm, "total_ref_ms", "ratio_ref_vs_patch")])
     return rows
 
 
-TABLE_HEADER = ["variant", "tokens/step", "minADE6@1s", "minADE6@3s", "minADE6@5s", "ADE@5s", "FDE@5s",
-                "ms/step (vs patch)"]
+def table_header(result: dict) -> list[str]:
+    k = result["config"]["samples"]
+    ref = result["config"].get("reference_decoder") or "-"
+    return ["variant", "tokens/step", f"minADE{k}@1s", f"minADE{k}@3s", f"minADE{k}@5s", "ADE@5s", "FDE@5s",
+            "ms/step (vs patch)", f"ms/step, {ref} decoder (vs patch)"]
 
 
 def markdown_table(result: dict, group: str = "all") -> str:
-    k = result["config"]["samples"]
-    head = [h.replace("6", str(k)) if h.startswith("minADE") else h for h in TABLE_HEADER]
+    head = table_header(result)
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in table_rows(result, group)]
     return "\n".join(lines)
@@ -479,12 +512,20 @@ def figure(result: dict, path) -> None:
         ax.set_title(f"held-out, {group} ({n} anchors)")
         ax.legend(fontsize=8)
     ax = axes[2]
-    for n in names:
+    ref = result["config"].get("reference_decoder")
+    for i, n in enumerate(names):
         r = result["variants"][n]
-        ax.scatter(r["tokens"], r["timing"]["total_ms"], s=30)
+        c = f"C{i % 10}"
+        ax.scatter(r["tokens"], r["timing"]["total_ms"], s=30, color=c, marker="o")
         ax.annotate(n, (r["tokens"], r["timing"]["total_ms"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        if "total_ref_ms" in r["timing"]:
+            ax.scatter(r["tokens"], r["timing"]["total_ref_ms"], s=30, color=c, marker="^")
     ax.set_xlabel("sensor tokens per timestep")
     ax.set_ylabel("tokenizer + prefill (ms, batch 1)")
+    if ref:
+        ax.scatter([], [], marker="o", color="k", label="policy decoder")
+        ax.scatter([], [], marker="^", color="k", label=f"{ref} decoder")
+        ax.legend(fontsize=8)
     ax.set_title(result["machine"].get("gpu", "CPU"))
     fig.tight_layout()
     fig.savefig(path, dpi=110)

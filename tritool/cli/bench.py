@@ -73,7 +73,7 @@ def policy_cmd(
     workers: Optional[int] = typer.Option(None, help="Processes rendering the planning scenes."),
 ):
     """Train the same small autoregressive policy on past-only / patch / triplane / Flex tokens; score held-out scenes."""
-    from tritool.bench.policy import PolicyBenchConfig, run_policy_bench, table_rows, write_outputs
+    from tritool.bench.policy import PolicyBenchConfig, run_policy_bench, table_header, table_rows, write_outputs
     from tritool.errors import TritoolError
 
     with user_errors():
@@ -96,11 +96,9 @@ def policy_cmd(
         if variants:
             cfg.variants = tuple(split_list(variants))
         res = run_policy_bench(cfg, log=lambda m: console.print(m, highlight=False, markup=False))
-        k = cfg.samples
         for group in ("all", "vision"):
             t = Table(title=f"held-out scenes ({group}), mean ± std over seeds {list(cfg.seeds)}")
-            for col in ("variant", "tokens/step", f"minADE{k}@1s", f"minADE{k}@3s", f"minADE{k}@5s", "ADE@5s",
-                        "FDE@5s", "ms/step (vs patch)"):
+            for col in table_header(res):
                 t.add_column(col)
             for row in table_rows(res, group):
                 t.add_row(*row)
