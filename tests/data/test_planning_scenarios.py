@@ -49,7 +49,7 @@ def test_road_without_curve_start_is_the_old_arc():
 # ------------------------------------------------------------------------------------------ scenarios
 def _relative(spec, frame: int):
     """Trajectory at the anchor frame, as the benchmark samples it (10 Hz frame poses, ego frame at t0)."""
-    n = 66
+    n = 71
     ts = np.array([spec.frame_timestamp_ns(k) for k in range(n)], dtype=np.int64)
     poses = np.stack([spec.trajectory.T_world_ego_at_ns(t) for t in ts])
     return sample_ego_trajectory(ts, poses, int(ts[frame]), 10, 50)
@@ -90,12 +90,18 @@ def test_lead_brake_ego_slows_behind_the_lead_car():
     fut_speed = np.linalg.norm(np.diff(tr["xy"][10:], axis=0), axis=1) / 0.1
     assert fut_speed[-1] < 0.05 and fut_speed.min() < v - 5  # the ego decelerates to a stop
     assert np.all(np.diff(fut_speed) < 1e-6)  # and only decelerates
-    for t in np.linspace(0.0, 6.5, 66):  # never closer than 1.5 m bumper to bumper
+    for t in np.linspace(0.0, 7.0, 71):  # never closer than 1.5 m bumper to bumper
         gap = lead.s_at(t) - traj.s_at(t) - EGO_FRONT_M - lead.box.size[0] / 2
         assert gap >= 1.5 - 1e-9
         assert lead.box_at(spec.road, t).tex["brake"] == (t >= p["lead_brake_t_s"])
-    final_gap = lead.s_at(6.5) - traj.s_at(6.5) - EGO_FRONT_M - lead.box.size[0] / 2
-    assert final_gap == pytest.approx(p["stop_clearance_m"], abs=0.05)
+    # both come to rest: the ego at the clearance it was given behind the lead car
+    t_r, a_e = p["ego_brake_t_s"], p["ego_decel_mps2"]
+    ego_stop = traj.s_at(t_r) + v * v / (2 * a_e)
+    lead_stop = lead.s_at(p["lead_brake_t_s"]) + v * v / (2 * p["lead_decel_mps2"])
+    assert lead_stop - ego_stop - EGO_FRONT_M - lead.box.size[0] / 2 == pytest.approx(p["stop_clearance_m"], abs=0.02)
+    t_end = t_r + v / a_e
+    if t_end < 7.9:  # inside the tabulated profile
+        assert traj.s_at(t_end + 0.05) == pytest.approx(ego_stop, abs=0.02) and traj.speed_at(t_end + 0.05) < 1e-6
 
 
 def test_obstacle_ego_stops_or_changes_lane_before_the_barrier():
@@ -114,10 +120,13 @@ def test_obstacle_ego_stops_or_changes_lane_before_the_barrier():
             pytest.approx(l0, abs=1e-9)
         tr = _relative(spec, info["anchor_frames"][0])
         assert np.abs(tr["yaw"][:11]).max() < 1e-9 and np.abs(tr["xy"][:11, 1]).max() < 1e-6
-        if maneuver == "stop":
+        if maneuver == "stop":  # the ego brakes at a constant rate to rest the given clearance before the barrier
             face = p["barrier_s"] - barrier.size[0] / 2
-            assert face - (traj.s_at(6.5) + EGO_FRONT_M) == pytest.approx(p["stop_clearance_m"], abs=0.05)
-            assert traj.speed_at(6.5) < 1e-6
+            v, t_m, a_e = info["ego_speed_mps"], p["ego_brake_t_s"], p["ego_decel_mps2"]
+            assert face - traj.s_at(t_m) == pytest.approx(p["act_distance_m"] - barrier.size[0] / 2, abs=1e-6)
+            assert face - (traj.s_at(t_m) + v * v / (2 * a_e) + EGO_FRONT_M) == pytest.approx(p["stop_clearance_m"],
+                                                                                               abs=1e-6)
+            assert traj.speed_at(t_m + 1.0) == pytest.approx(v - a_e, abs=0.01)
         else:
             assert traj.lateral_at(0.0) == l0
             assert traj.lateral_at(6.5) == pytest.approx(p["target_lateral_m"], abs=1e-9)
@@ -140,7 +149,7 @@ def test_scenarios_are_deterministic_by_seed():
     assert [x.center for x in a.boxes] == [x.center for x in b.boxes]
     assert [x.center for x in a.boxes] != [x.center for x in c.boxes]
     assert [scenario_of(i) for i in range(7)] == list(PLANNING_SCENARIOS) + ["cruise", "curve_left"]
-    assert anchor_frames(66) == list(range(10, 16)) and anchor_frames(61) == [10]
+    assert anchor_frames(71) == list(range(10, 21)) and anchor_frames(61) == [10]
     with pytest.raises(TritoolError):
         make_planning_scene(0, 0, "cruise", n_frames=60)
 

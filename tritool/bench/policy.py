@@ -46,11 +46,11 @@ GROUPS_FIXED = ("all", "vision", "cruise")
 @dataclass
 class PolicyBenchConfig:
     work: Path = Path("runs/bench-policy")
-    scenes: int = 60
+    scenes: int = 80
     heldout: int = 20  # the last scenes of the set (the five scenarios in turn, so balanced when a multiple of 5)
     data_seed: int = 0
-    frames: int = 66
-    image_hw: tuple[int, int] = (64, 96)
+    frames: int = 71
+    image_hw: tuple[int, int] = (48, 72)  # rendered and autoencoder input size
     cameras: tuple[str, ...] = ("CAM_FRONT_WIDE", "CAM_FRONT_TELE", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
     grid: tuple[int, int, int] = (48, 48, 24)
     ae_steps: int = 1200

@@ -34,10 +34,10 @@ PLANNING_FORMAT = "tritool-planning-scenes"
 
 @dataclass
 class PlanningDataConfig:
-    scenes: int = 60
+    scenes: int = 80
     seed: int = 0
     frames: int = PLANNING_FRAMES
-    image_hw: tuple[int, int] = (64, 96)  # rendered at the size the cpu-small autoencoder trains at
+    image_hw: tuple[int, int] = (48, 72)  # small: rendering is most of the set's cost (~15 ms a 48x72 image)
     cameras: tuple[str, ...] = FRONT_CAMERAS  # the paper's driving setup: the 4 front-facing cameras
     depth: bool = False
     jpeg_quality: int = SAMPLE_JPEG_QUALITY

@@ -8,9 +8,9 @@ around them so that the last second before t0 is plain straight driving at const
 
 - `cruise`: constant speed on a straight or gently, constantly curved road (the past predicts the future);
   half of them follow a lead car at 28-45 m that keeps the ego's speed (brake lights off).
-- `curve_left` / `curve_right`: a straight road that turns into an arc of radius 30-60 m starting 25-40 m
-  ahead of the ego at t = 1 s (20-40 m ahead at the anchors); the ego keeps its lane (the road geometry
-  drives it) at min(v, sqrt(2.5 R)) m/s.
+- `curve_left` / `curve_right`: a straight road that turns into an arc of radius 30-60 m starting 30-40 m
+  ahead of the ego at t = 1 s (18-40 m ahead at the anchors of a 71-frame scene); the ego keeps its lane (the
+  road geometry drives it) at min(v, sqrt(2.5 R)) m/s.
 - `lead_brake`: a lead car 14-22 m ahead at the ego's speed brakes at t_b = 0.5-1.0 s (brake lights on from
   then) at 3-5.5 m/s^2 to a stop; the ego reacts 0.6-1.2 s later and brakes at the constant deceleration that
   stops it 2-3.5 m behind the lead car (the lead car's motion drives it; checked collision-free).
@@ -40,7 +40,7 @@ PLANNING_SCENARIOS: tuple[str, ...] = ("cruise", "curve_left", "curve_right", "l
 VISION_SCENARIOS: tuple[str, ...] = ("curve_left", "curve_right", "lead_brake", "obstacle")
 PAST_STEPS = 10  # 1 s at 10 Hz
 FUTURE_STEPS = 50  # 5 s at 10 Hz
-PLANNING_FRAMES = 66  # six anchors: frames 10..15 (t0 = 1.0 .. 1.5 s)
+PLANNING_FRAMES = 71  # eleven anchors: frames 10..20 (t0 = 1.0 .. 2.0 s); 7.1 s per scene
 EGO_FRONT_M = 3.7  # ego reference point (rear axle) to its front bumper
 PROFILE_DT_S = 0.001
 _T_FIRST_ANCHOR = PAST_STEPS * FRAME_PERIOD_NS / 1e9
@@ -188,7 +188,7 @@ def make_planning_scene(seed: int, index: int, scenario: str, name: str | None =
     elif scenario in ("curve_left", "curve_right"):
         radius = float(rng.uniform(30.0, 60.0))
         v = min(v, float(np.sqrt(2.5 * radius)))  # lateral acceleration <= 2.5 m/s^2 in the bend
-        ahead = float(rng.uniform(25.0, 40.0))  # curve start ahead of the ego at the first anchor
+        ahead = float(rng.uniform(30.0, 40.0))  # curve start ahead of the ego at the first anchor
         road = _road(rng, (1.0 if scenario == "curve_left" else -1.0) / radius, v * ta + ahead)
         params.update(radius_m=radius, curve_start_s=road.curve_start, curve_ahead_at_first_anchor_m=ahead)
     else:
