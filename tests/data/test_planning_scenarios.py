@@ -135,6 +135,9 @@ def test_obstacle_ego_stops_or_changes_lane_before_the_barrier():
 
 def test_cruise_is_plain_constant_speed():
     spec, info = make_planning_scene(0, 0, "cruise")
+    assert all(isinstance(m, ProfileMover) for m in spec.movers)  # no traffic but the scenario's own lead car
+    busy, _ = make_planning_scene(0, 0, "cruise", traffic=True)
+    assert len(busy.movers) > len(spec.movers)
     tr = _relative(spec, info["anchor_frames"][0])
     speed = np.linalg.norm(np.diff(tr["xy"], axis=0), axis=1) / 0.1
     np.testing.assert_allclose(speed, info["ego_speed_mps"] * speed / speed, rtol=2e-3)  # off-centre on an arc: 1 - kappa l

@@ -46,7 +46,7 @@ GROUPS_FIXED = ("all", "vision", "cruise")
 @dataclass
 class PolicyBenchConfig:
     work: Path = Path("runs/bench-policy")
-    scenes: int = 80
+    scenes: int = 120
     heldout: int = 20  # the last scenes of the set (the five scenarios in turn, so balanced when a multiple of 5)
     data_seed: int = 0
     frames: int = 71
@@ -60,6 +60,8 @@ class PolicyBenchConfig:
     steps: int = 300
     batch: int = 16
     lr: float = 1e-3
+    weight_decay: float = 0.01
+    token_dropout: float = 0.0  # training-time dropout of whole sensor tokens (the same for every variant)
     dim: int = 64
     layers: int = 2
     heads: int = 4
@@ -144,10 +146,10 @@ class Samples:
         self.tokens = torch.from_numpy(np.stack([tokenizer.encode(f, v) for f, v in zip(self.future, self.v0)]))
         self.past = past_features(self.past_xy.float(), self.past_yaw.float(), torch.from_numpy(self.v0).float())
         tr = self.train_idx
-        # per-channel statistics of the training anchors (the same treatment for every sensor input)
+        # Inputs standardised per channel with statistics of the training anchors only (every sensor input alike:
+        # patch tokens over anchors and tokens, each plane over anchors and cells).
         self.patch = _normalise(doc["patch"].float(), tr, dims=(0, 1))
-        self.planes = tuple(_normalise_planes(doc[f"planes_{p}"].float(), tr) for p in ("xy", "xz", "yz"))
-        # the same statistics with the planes: one mean/std per channel over all three planes' cells
+        self.planes = tuple(_normalise(doc[f"planes_{p}"].float(), tr, dims=(0, 2, 3)) for p in ("xy", "xz", "yz"))
         self.scenario = doc["scenario"]
 
     def sensor(self, kind: str, idx: torch.Tensor):
@@ -163,10 +165,6 @@ def _normalise(x: torch.Tensor, train_idx: torch.Tensor, dims) -> torch.Tensor:
     mean = ref.mean(dim=dims, keepdim=True)
     std = ref.std(dim=dims, keepdim=True).clamp_min(1e-4)
     return (x - mean) / std
-
-
-def _normalise_planes(x: torch.Tensor, train_idx: torch.Tensor) -> torch.Tensor:
-    return _normalise(x, train_idx, dims=(0, 2, 3))
 
 
 def build_policy(name: str, cfg: PolicyBenchConfig, doc: dict, tokenizer):
@@ -189,14 +187,14 @@ def build_policy(name: str, cfg: PolicyBenchConfig, doc: dict, tokenizer):
         sensor = FlexSensor(C, n_cams, int(doc["patch"].shape[1]) // n_cams, spec["tokens"],
                             DecoderSize(cfg.dim, cfg.flex_layers, cfg.heads, cfg.ffn))
     past_dim = PAST_FEATURES * 11 + 1
-    return Policy(sensor, size, past_dim, tokenizer.vocab, tokenizer.n_tokens), spec
+    return Policy(sensor, size, past_dim, tokenizer.vocab, tokenizer.n_tokens, cfg.token_dropout), spec
 
 
 def train_policy(model, data: Samples, kind: str, cfg: PolicyBenchConfig, seed: int) -> dict:
     """AdamW, warm-up + cosine, `cfg.steps` steps of `cfg.batch` training anchors in a seeded epoch order."""
     from tritool.bench.policy_model import lr_at
 
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=0.01)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     g = torch.Generator().manual_seed(int(seed) * 7919 + 17)
     n = len(data.train_idx)
     order = torch.empty(0, dtype=torch.long)

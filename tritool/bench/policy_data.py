@@ -177,6 +177,7 @@ def encode_anchors(ckpt: Path, shards: Path, scenes: list[dict], out: Path, log,
             cols = [shard_set.read_columns(r, ["timestamp_ns", "T_world_ego"]) for r in refs]
             ts = np.array([c["timestamp_ns"] for c in cols], dtype=np.int64)
             poses = np.stack([np.asarray(c["T_world_ego"], dtype=np.float64).reshape(4, 4) for c in cols])
+            items = []
             for a in s["anchor_frames"]:
                 if (s["name"], a) not in index:
                     raise TritoolError(f"scene {s['name']} has no frame {a} in the shards", shards)
@@ -184,18 +185,23 @@ def encode_anchors(ckpt: Path, shards: Path, scenes: list[dict], out: Path, log,
                 if not np.all(tr["valid"]):
                     raise TritoolError(f"scene {s['name']} frame {a}: trajectory not valid over 1 s past + 5 s future",
                                        shards)
-                item = ds[index[(s["name"], a)]]
-                imgs, K, T = item["images"][None], item["K"][None], item["T_ego_cam"][None]
-                planes = model.encode(imgs, K, T)
-                feats = model.encoder(item["images"])
+                items.append(ds[index[(s["name"], a)]])
                 rows["scene"].append(s["name"])
                 rows["scenario"].append(s["scenario"])
                 rows["frame_index"].append(int(a))
                 rows["xy"].append(torch.from_numpy(np.asarray(tr["xy"], dtype=np.float32)))
                 rows["yaw"].append(torch.from_numpy(np.asarray(tr["yaw"], dtype=np.float32)))
-                for name, p in zip(("planes_xy", "planes_xz", "planes_yz"), planes):
-                    rows[name].append(p[0].half())
-                rows["patch"].append(patch_tokens(feats).half())
+            for chunk in range(0, len(items), 8):  # a scene's anchors in batches (the encoder is per-sample exact)
+                part = items[chunk:chunk + 8]
+                imgs = torch.stack([it["images"] for it in part])
+                planes = model.encode(imgs, torch.stack([it["K"] for it in part]),
+                                      torch.stack([it["T_ego_cam"] for it in part]))
+                feats = model.encoder(imgs.flatten(0, 1))
+                for j in range(len(part)):
+                    for name, p in zip(("planes_xy", "planes_xz", "planes_yz"), planes):
+                        rows[name].append(p[j].half())
+                    n = imgs.shape[1]
+                    rows["patch"].append(patch_tokens(feats[j * n:(j + 1) * n]).half())
     doc = {k: (torch.stack(v) if v and torch.is_tensor(v[0]) else v) for k, v in rows.items()}
     doc.update(key=key, cameras=list(ds.cameras), checkpoint_sha256=ck_sha, image_hw=list(cfg.model.image_hw),
                grid=list(model.grid_spec.shape), feat_dim=int(cfg.model.feat_dim),

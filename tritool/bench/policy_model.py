@@ -105,10 +105,12 @@ class FlexSensor(nn.Module):
 
 
 class Policy(nn.Module):
-    def __init__(self, sensor: nn.Module, size: DecoderSize, past_dim: int, vocab: int, n_traj_tokens: int):
+    def __init__(self, sensor: nn.Module, size: DecoderSize, past_dim: int, vocab: int, n_traj_tokens: int,
+                 token_dropout: float = 0.0):
         super().__init__()
         d = size.dim
         self.sensor = sensor
+        self.token_dropout = token_dropout  # training only: each sensor token is zeroed with this probability
         self.slots = nn.Parameter(torch.randn(max(sensor.n_tokens, 1), d) * 0.02)
         self.past = nn.Sequential(nn.Linear(past_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.tok = nn.Embedding(vocab, d)
@@ -125,6 +127,8 @@ class Policy(nn.Module):
     def prefix(self, sensor_in, past: torch.Tensor) -> torch.Tensor:
         """Sensor tokens (+ slot embeddings) and the past token: (B, L + 1, D)."""
         s = self.sensor(sensor_in if sensor_in is not None else past)
+        if s.shape[1] and self.training and self.token_dropout > 0:
+            s = s * (torch.rand(s.shape[:2], device=s.device) >= self.token_dropout)[..., None]
         if s.shape[1]:
             s = s + self.slots[: s.shape[1]]
         return torch.cat([s, self.past(past)[:, None]], 1)

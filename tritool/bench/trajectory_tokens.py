@@ -88,24 +88,35 @@ class TrajectoryTokenizer:
             parts.append(xy)
         return np.concatenate(parts, axis=-2)
 
-    def encode(self, future_xy: np.ndarray, v0: float) -> np.ndarray:
-        """future_xy (future_steps, 2) ground truth, v0 m/s -> tokens (n_tokens,) int64 (greedy, closed loop)."""
+    def encode(self, future_xy: np.ndarray, v0: float, lookahead: bool = True) -> np.ndarray:
+        """future_xy (future_steps, 2) ground truth, v0 m/s -> tokens (n_tokens,) int64 (closed loop).
+
+        Segment by segment from the state the tokens so far reach, the token minimising the squared distance
+        of its waypoints to the truth plus that of the best next token's (a one-segment look-ahead: without it
+        a greedy choice matches positions with the wrong speed or heading and the next token overcorrects, so
+        braking onsets and lane changes come out as alternating tokens that no policy can predict)."""
         future_xy = np.asarray(future_xy, dtype=np.float64)
         if future_xy.shape != (self.future_steps, 2):
             raise ValueError(f"future_xy must be ({self.future_steps}, 2), got {future_xy.shape}")
         a_all, k_all = self.token_values()
+        V, n = self.vocab, self.steps_per_token
         # Ties (a stopped ego: every a <= 0 and every curvature give the same waypoints) go to the token
         # nearest "hold speed, straight"; 1e-9 m^2 per bin never outweighs a real difference.
         neutral = 1e-9 * (np.abs(a_all) / np.ptp(self.accels) * len(self.accels)
                           + np.abs(np.searchsorted(np.sort(self.curvatures), k_all) - len(self.curvatures) // 2))
         state = np.array([0.0, 0.0, 0.0, float(v0)])
         tokens = np.empty(self.n_tokens, dtype=np.int64)
-        n = self.steps_per_token
         for i in range(self.n_tokens):
-            cand = np.broadcast_to(state, (self.vocab, 4))
-            xy, finals = self.rollout(cand, a_all, k_all, n)
+            xy, finals = self.rollout(np.broadcast_to(state, (V, 4)), a_all, k_all, n)
             err = ((xy - future_xy[i * n:(i + 1) * n]) ** 2).sum(axis=(-1, -2)) + neutral
-            best = int(np.argmin(err))
+            if lookahead and i + 1 < self.n_tokens:  # for the 24 best first tokens only (the rest cannot win)
+                top = np.argsort(err, kind="stable")[:24]
+                xy2, _ = self.rollout(np.repeat(finals[top], V, axis=0), np.tile(a_all, len(top)),
+                                      np.tile(k_all, len(top)), n)
+                err2 = ((xy2 - future_xy[(i + 1) * n:(i + 2) * n]) ** 2).sum(axis=(-1, -2)).reshape(len(top), V)
+                best = int(top[np.argmin(err[top] + err2.min(axis=1))])
+            else:
+                best = int(np.argmin(err))
             tokens[i] = best
             state = finals[best]
         return tokens

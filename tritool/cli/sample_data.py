@@ -15,7 +15,7 @@ def sample_data_cmd(
     out: Path = typer.Option(Path("sample_data"), "--out", "-o", help="Folder to (re)write."),
     scenario: str = typer.Option("sample", help="sample: the bundled 12-scene set in every layout; planning: "
                                                 "cruise / curve / lead-brake / obstacle scenes for the policy benchmark."),
-    scenes: int = typer.Option(80, help="planning: number of scenes (the five scenarios in turn)."),
+    scenes: int = typer.Option(120, help="planning: number of scenes (the five scenarios in turn)."),
     seed: int = typer.Option(0, help="planning: seed of the set (same seed and options, same bytes)."),
     frames: int = typer.Option(71, help="planning: frames per scene at 10 Hz (>= 61: 1 s past + 5 s future); "
                                         "frames 10 .. frames-51 are the anchors."),

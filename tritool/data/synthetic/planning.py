@@ -30,11 +30,12 @@ from .scenarios import FUTURE_STEPS, PAST_STEPS, PLANNING_FRAMES, PLANNING_SCENA
 
 SCENARIOS_JSON = "scenarios.json"
 PLANNING_FORMAT = "tritool-planning-scenes"
+PLANNING_VERSION = 2  # 2: no traffic in the other lanes
 
 
 @dataclass
 class PlanningDataConfig:
-    scenes: int = 80
+    scenes: int = 120
     seed: int = 0
     frames: int = PLANNING_FRAMES
     image_hw: tuple[int, int] = (48, 72)  # small: rendering is most of the set's cost (~15 ms a 48x72 image)
@@ -45,7 +46,8 @@ class PlanningDataConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["image_hw"], d["cameras"] = list(self.image_hw), list(self.cameras)
-        return {**d, "generator_version": GENERATOR_VERSION, "past_steps": PAST_STEPS, "future_steps": FUTURE_STEPS}
+        return {**d, "generator_version": GENERATOR_VERSION, "planning_version": PLANNING_VERSION,
+                "past_steps": PAST_STEPS, "future_steps": FUTURE_STEPS}
 
     def check(self) -> None:
         if self.scenes < 1:

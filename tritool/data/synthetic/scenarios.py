@@ -1,7 +1,10 @@
 """Planning scenarios: street scenes whose future ego motion the cameras reveal but the past does not.
 
-Every scene is a street of `scene.populate_street` (buildings, parked cars, posts, traffic in the lanes the
-ego never enters) with an ego that starts at arclength s = 0 at t = 0 and drives at a speed v of 8-12 m/s.
+Every scene is a street of `scene.populate_street` (buildings, parked cars, lamp posts) with an ego that
+starts at arclength s = 0 at t = 0 and drives at a speed v of 8-12 m/s. The only moving car is the scenario's
+lead car: traffic in the other lanes (`traffic=True`) is off by default, because with the few dozen training
+scenes a CPU benchmark affords, a small policy learns "a car ahead, so brake" from oncoming cars (measured:
+cruise and lane-change scenes got braking trajectories) instead of the lead car's gap and brake lights.
 Anchor times (where a planner is asked for the next 5 s from the last 1 s) are the frames
 `anchor_frames(n_frames)` = 10 .. n_frames - 51, i.e. t0 = 1.0 s onwards; each scenario times its event
 around them so that the last second before t0 is plain straight driving at constant speed (or nearly so):
@@ -162,7 +165,7 @@ def _road(rng, kappa: float = 0.0, curve_start: float | None = None) -> Road:
 
 
 def make_planning_scene(seed: int, index: int, scenario: str, name: str | None = None,
-                        n_frames: int = PLANNING_FRAMES) -> tuple[SceneSpec, dict]:
+                        n_frames: int = PLANNING_FRAMES, traffic: bool = False) -> tuple[SceneSpec, dict]:
     """Scene `index` of the planning set of `seed`, of the given scenario.
 
     Returns (SceneSpec with a ProfileTrajectory, info: scenario, parameters, anchor frames)."""
@@ -195,7 +198,7 @@ def make_planning_scene(seed: int, index: int, scenario: str, name: str | None =
         road = _road(rng)
     ego_lane = int(rng.integers(road.n_lanes // 2))
     l0 = road.lane_center(ego_lane)
-    traffic = [k for k in range(road.n_lanes // 2) if k != ego_lane] + [-(j + 1) for j in range(road.n_lanes // 2)]
+    traffic_lanes = [k for k in range(road.n_lanes // 2) if k != ego_lane] + [-(j + 1) for j in range(road.n_lanes // 2)]
 
     if scenario == "cruise" and rng.random() < 0.5:
         car = _car_box(rng, int(rng.integers(2**31)))
@@ -243,7 +246,7 @@ def make_planning_scene(seed: int, index: int, scenario: str, name: str | None =
             l1 = road.lane_center(target)
             t_lc = float(rng.uniform(2.5, 3.5))
             lateral_profile = l0 + (l1 - l0) * smoothstep5((t - t_m) / t_lc)
-            traffic = [k for k in traffic if k != target]
+            traffic_lanes = [k for k in traffic_lanes if k != target]
             params.update(maneuver="lane_change", lane_change_t_s=t_m, lane_change_duration_s=t_lc,
                           target_lateral_m=l1)
         else:
@@ -261,7 +264,8 @@ def make_planning_scene(seed: int, index: int, scenario: str, name: str | None =
     T_world_road = make_T(_Rz(yaw0), [float(offset[0]), float(offset[1]), 0.0])
     traj = ProfileTrajectory(road, t, s_ego, lat, T_world_road, BASE_TIMESTAMP_NS + int(index) * 1_000_000_000_000)
     look = random_look(rng)
-    boxes, traffic_movers = populate_street(rng, road, (-40.0, 230.0), ego_lane, v, traffic_lanes=traffic)
+    boxes, traffic_movers = populate_street(rng, road, (-40.0, 230.0), ego_lane, v,
+                                            traffic_lanes=traffic_lanes if traffic else [])
     desc = (f"synthetic planning scene, seed {seed} index {index}, scenario {scenario}, {road.n_lanes} lanes, "
             f"ego {v:.2f} m/s in lane {ego_lane}")
     spec = SceneSpec(int(index), name, road, traj, tuple(boxes + extra_boxes), tuple(traffic_movers + movers),
