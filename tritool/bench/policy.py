@@ -62,6 +62,9 @@ class PolicyBenchConfig:
     lr: float = 1e-3
     weight_decay: float = 0.01
     token_dropout: float = 0.0  # training-time dropout of whole sensor tokens (the same for every variant)
+    eval_every: int = 50  # steps between validation losses (the best step's weights are kept)
+    val_every: int = 10  # every val_every-th training scene is the policies' validation scene (not fitted on)
+    policy_workers: int | None = None  # processes training policies side by side (None: up to 2, the CPU count)
     dim: int = 64
     layers: int = 2
     heads: int = 4
@@ -78,13 +81,21 @@ class PolicyBenchConfig:
     def quick(cls, work: Path) -> "PolicyBenchConfig":
         """CI size: 2 scenes (one held out), 1 anchor each, 1 camera, tiny images, a few steps (a smoke test)."""
         return cls(work=work, scenes=2, heldout=1, frames=61, image_hw=(24, 40), cameras=("CAM_FRONT_WIDE",),
-                   ae_steps=2, seeds=(0,), steps=2,
+                   ae_steps=2, seeds=(0,), steps=2, policy_workers=1,
                    batch=2, timing_repeats=1, ae_overrides=["image_hw=[24,40]", "train.rays_per_step=256"])
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["work"] = str(self.work)
         return json.loads(json.dumps(d))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyBenchConfig":
+        d = dict(d)
+        d["work"] = Path(d["work"])
+        for k in ("image_hw", "cameras", "grid", "variants", "seeds"):
+            d[k] = tuple(d[k])
+        return cls(**d)
 
 
 def triplane_patch(paper_name: str, grid: tuple[int, int, int]) -> tuple[int, int, int]:
@@ -126,45 +137,75 @@ def variant_spec(name: str, cfg: PolicyBenchConfig) -> dict:
 
 # ----------------------------------------------------------------------------------------- data
 class Samples:
-    """Anchor samples in memory: sensor inputs (normalised with training statistics), past, targets."""
+    """Anchor samples: sensor inputs (float16 as cached, standardised per batch with training statistics), past
+    features, trajectory tokens and the ground-truth future, split into train / validation / scored anchors."""
 
-    def __init__(self, doc: dict, train_scenes: list[str], tokenizer):
+    def __init__(self, doc: dict, train_scenes: list[str], tokenizer, val_scenes: list[str] = (),
+                 traj_tokens: np.ndarray | None = None):
         from tritool.bench.policy_model import past_features
         from tritool.bench.trajectory_tokens import speed_at_t0
 
         self.doc = doc
         scenes = doc["scene"]
-        self.train_idx = torch.tensor([i for i, s in enumerate(scenes) if s in train_scenes], dtype=torch.long)
-        self.test_idx = torch.tensor([i for i, s in enumerate(scenes) if s not in train_scenes], dtype=torch.long)
+        fit = set(train_scenes) - set(val_scenes)
+        self.train_idx = torch.tensor([i for i, s in enumerate(scenes) if s in fit], dtype=torch.long)
+        self.val_idx = torch.tensor([i for i, s in enumerate(scenes) if s in set(val_scenes)], dtype=torch.long)
+        self.test_idx = torch.tensor([i for i, s in enumerate(scenes) if s not in set(train_scenes)], dtype=torch.long)
         if not len(self.train_idx) or not len(self.test_idx):
             raise TritoolError("the policy benchmark needs anchors in both trained and held-out scenes")
         xy, yaw = doc["xy"].double().numpy(), doc["yaw"].double().numpy()
         P = 10
-        self.past_xy, self.past_yaw = torch.from_numpy(xy[:, : P + 1]), torch.from_numpy(yaw[:, : P + 1])
         self.future = xy[:, P + 1:]
         self.v0 = np.array([speed_at_t0(p) for p in xy[:, : P + 1]])
-        self.tokens = torch.from_numpy(np.stack([tokenizer.encode(f, v) for f, v in zip(self.future, self.v0)]))
-        self.past = past_features(self.past_xy.float(), self.past_yaw.float(), torch.from_numpy(self.v0).float())
-        tr = self.train_idx
+        if traj_tokens is None:
+            traj_tokens = trajectory_targets(doc, tokenizer)
+        self.tokens = torch.as_tensor(traj_tokens, dtype=torch.long)
+        self.past = past_features(torch.from_numpy(xy[:, : P + 1]).float(), torch.from_numpy(yaw[:, : P + 1]).float(),
+                                  torch.from_numpy(self.v0).float())
         # Inputs standardised per channel with statistics of the training anchors only (every sensor input alike:
         # patch tokens over anchors and tokens, each plane over anchors and cells).
-        self.patch = _normalise(doc["patch"].float(), tr, dims=(0, 1))
-        self.planes = tuple(_normalise(doc[f"planes_{p}"].float(), tr, dims=(0, 2, 3)) for p in ("xy", "xz", "yz"))
+        self.stats = {"patch": _channel_stats(doc["patch"], self.train_idx, channel_dim=2)}
+        for p in ("xy", "xz", "yz"):
+            self.stats[p] = _channel_stats(doc[f"planes_{p}"], self.train_idx, channel_dim=1)
         self.scenario = doc["scenario"]
 
     def sensor(self, kind: str, idx: torch.Tensor):
         if kind == "none":
             return None
         if kind in ("patch", "flex"):
-            return self.patch[idx]
-        return tuple(p[idx] for p in self.planes)
+            m, sd = self.stats["patch"]
+            return (self.doc["patch"][idx].float() - m) / sd
+        out = []
+        for p in ("xy", "xz", "yz"):
+            m, sd = self.stats[p]
+            out.append((self.doc[f"planes_{p}"][idx].float() - m) / sd)
+        return tuple(out)
 
 
-def _normalise(x: torch.Tensor, train_idx: torch.Tensor, dims) -> torch.Tensor:
-    ref = x[train_idx]
-    mean = ref.mean(dim=dims, keepdim=True)
-    std = ref.std(dim=dims, keepdim=True).clamp_min(1e-4)
-    return (x - mean) / std
+def trajectory_targets(doc: dict, tokenizer) -> np.ndarray:
+    """(A, n_tokens) trajectory tokens of every anchor's ground-truth future."""
+    from tritool.bench.trajectory_tokens import speed_at_t0
+
+    xy = doc["xy"].double().numpy()
+    return np.stack([tokenizer.encode(x[11:], speed_at_t0(x[:11])) for x in xy])
+
+
+def _channel_stats(x: torch.Tensor, idx: torch.Tensor, channel_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std per channel over the anchors idx (and every other axis), accumulated in float64 chunks;
+    shaped to broadcast against a batch of x."""
+    C = x.shape[channel_dim]
+    total, sq, n = torch.zeros(C, dtype=torch.float64), torch.zeros(C, dtype=torch.float64), 0
+    dims = [d for d in range(x.dim()) if d != channel_dim]
+    for chunk in idx.split(64):
+        v = x[chunk].double()
+        total += v.sum(dim=dims)
+        sq += (v * v).sum(dim=dims)
+        n += v.numel() // C
+    mean = total / n
+    std = (sq / n - mean * mean).clamp_min(0).sqrt().clamp_min(1e-4)
+    shape = [1] * x.dim()
+    shape[channel_dim] = C
+    return mean.float().view(shape), std.float().view(shape)
 
 
 def build_policy(name: str, cfg: PolicyBenchConfig, doc: dict, tokenizer):
@@ -191,14 +232,20 @@ def build_policy(name: str, cfg: PolicyBenchConfig, doc: dict, tokenizer):
 
 
 def train_policy(model, data: Samples, kind: str, cfg: PolicyBenchConfig, seed: int) -> dict:
-    """AdamW, warm-up + cosine, `cfg.steps` steps of `cfg.batch` training anchors in a seeded epoch order."""
+    """AdamW, warm-up + cosine, `cfg.steps` steps of `cfg.batch` training anchors in a seeded epoch order.
+
+    Every `cfg.eval_every` steps the teacher-forced loss on the validation scenes (training scenes the policy does
+    not fit on) is measured; the weights of the best such step are kept (the same rule for every variant)."""
+    import copy
+
     from tritool.bench.policy_model import lr_at
 
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     g = torch.Generator().manual_seed(int(seed) * 7919 + 17)
     n = len(data.train_idx)
     order = torch.empty(0, dtype=torch.long)
-    losses = []
+    losses, curve = [], []
+    best = (math.inf, 0, None)
     t0 = time.perf_counter()
     model.train()
     for step in range(cfg.steps):
@@ -214,9 +261,29 @@ def train_policy(model, data: Samples, kind: str, cfg: PolicyBenchConfig, seed: 
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         losses.append(float(loss.detach()))
+        if len(data.val_idx) and cfg.eval_every and ((step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps):
+            v = validation_loss(model, data, kind)
+            curve.append([step + 1, v])
+            if v < best[0]:
+                best = (v, step + 1, copy.deepcopy(model.state_dict()))
+            model.train()
     model.eval()
+    if best[2] is not None:
+        model.load_state_dict(best[2])
     tail = losses[-max(1, len(losses) // 10):]
-    return {"train_s": time.perf_counter() - t0, "final_loss": float(np.mean(tail)), "first_loss": losses[0]}
+    return {"train_s": time.perf_counter() - t0, "final_loss": float(np.mean(tail)), "first_loss": losses[0],
+            "best_step": best[1] if best[2] is not None else cfg.steps,
+            "best_val_loss": best[0] if best[2] is not None else None, "val_curve": curve}
+
+
+@torch.no_grad()
+def validation_loss(model, data: Samples, kind: str) -> float:
+    model.eval()
+    total, n = 0.0, 0
+    for chunk in data.val_idx.split(32):
+        total += float(model.loss(data.sensor(kind, chunk), data.past[chunk], data.tokens[chunk])) * len(chunk)
+        n += len(chunk)
+    return total / max(n, 1)
 
 
 def evaluate_policy(model, data: Samples, kind: str, cfg: PolicyBenchConfig, tokenizer, seed: int) -> dict:
@@ -273,6 +340,42 @@ def summarise(per_seed: dict) -> dict:
                 vals = np.array([per_seed[s][gname][h][m] for s in seeds])
                 out[gname][h][m] = [float(vals.mean()), float(vals.std(ddof=1) if len(vals) > 1 else 0.0)]
     return out
+
+
+def _policy_job(job) -> dict:
+    """Train and score one (variant, seed) policy on the cached tokens (runs in a worker process)."""
+    from tritool.bench.trajectory_tokens import TrajectoryTokenizer
+
+    tokens_path, train_scenes, val_scenes, traj_tokens, cfg_dict, name, seed, keep_state = job
+    cfg = PolicyBenchConfig.from_dict(cfg_dict)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    doc = torch.load(tokens_path, map_location="cpu", weights_only=True)
+    tokenizer = TrajectoryTokenizer()
+    data = Samples(doc, train_scenes, tokenizer, val_scenes, traj_tokens)
+    scored = [doc["scenario"][i] for i in data.test_idx.tolist()]
+    torch.manual_seed(seed)
+    model, spec = build_policy(name, cfg, doc, tokenizer)
+    info = train_policy(model, data, spec["kind"], cfg, seed)
+    metrics = group_metrics(evaluate_policy(model, data, spec["kind"], cfg, tokenizer, seed), scored)
+    return {"name": name, "seed": seed, "info": info, "metrics": metrics,
+            "state": model.state_dict() if keep_state else None}
+
+
+def _run_jobs(jobs: list, workers: int | None):
+    """Yield job results as they finish: in this process for one worker, else in spawned processes."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    workers = min(2, os.cpu_count() or 1) if workers is None else max(1, workers)
+    if workers == 1 or len(jobs) == 1:
+        for j in jobs:
+            yield _policy_job(j)
+        return
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        for f in as_completed([pool.submit(_policy_job, j) for j in jobs]):
+            yield f.result()
 
 
 # ----------------------------------------------------------------------------------------- timing
@@ -381,35 +484,39 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     stages["autoencoder_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    doc = encode_anchors(ckpt, shards, scen["scenes"], work / f"tokens-{run.name[3:]}.pt", log)
+    tokens_path = work / f"tokens-{run.name[3:]}.pt"
+    doc = encode_anchors(ckpt, shards, scen["scenes"], tokens_path, log)
     doc["shards"] = str(shards)
     stages["encode_s"] = time.perf_counter() - t
 
     tokenizer = TrajectoryTokenizer()
-    data = Samples(doc, train_scenes, tokenizer)
+    val_scenes = train_scenes[cfg.val_every - 1::cfg.val_every] if cfg.val_every else []
+    traj_tokens = trajectory_targets(doc, tokenizer)
+    data = Samples(doc, train_scenes, tokenizer, val_scenes, traj_tokens)
     scored = [doc["scenario"][i] for i in data.test_idx.tolist()]
     floor = displacement_errors(tokenizer.decode(data.tokens[data.test_idx].numpy(), data.v0[data.test_idx.numpy()])[:, None],
                                 data.future[data.test_idx.numpy()], HORIZONS_S)
+    t = time.perf_counter()
+    jobs = [(str(tokens_path), train_scenes, val_scenes, traj_tokens, cfg.to_dict(), name, seed, seed == cfg.seeds[0])
+            for name in cfg.variants for seed in cfg.seeds]
+    outcomes = {}
+    for res in _run_jobs(jobs, cfg.policy_workers):
+        outcomes[(res["name"], res["seed"])] = res
+        info, m = res["info"], res["metrics"]
+        log(f"policy {res['name']} seed {res['seed']}: loss {info['first_loss']:.2f} -> {info['final_loss']:.2f} in "
+            f"{info['train_s']:.0f} s (kept step {info['best_step']}); held-out minADE_{cfg.samples}@5s "
+            f"{m['all']['5s']['min_ade']:.2f} m, ADE@5s {m['all']['5s']['ade']:.2f} m")
     results: dict = {}
     models: dict = {}
     specs: dict = {}
-    t = time.perf_counter()
     for name in cfg.variants:
-        per_seed, train_info = {}, {}
-        for seed in cfg.seeds:
-            torch.manual_seed(seed)
-            model, spec = build_policy(name, cfg, doc, tokenizer)
-            info = train_policy(model, data, spec["kind"], cfg, seed)
-            errors = evaluate_policy(model, data, spec["kind"], cfg, tokenizer, seed)
-            per_seed[seed] = group_metrics(errors, scored)
-            train_info[seed] = info
-            log(f"policy {name} seed {seed}: loss {info['first_loss']:.2f} -> {info['final_loss']:.2f} in "
-                f"{info['train_s']:.0f} s; held-out minADE_{cfg.samples}@5s {per_seed[seed]['all']['5s']['min_ade']:.2f} m, "
-                f"ADE@5s {per_seed[seed]['all']['5s']['ade']:.2f} m")
-            if seed == cfg.seeds[0]:
-                models[name], specs[name] = model, spec
-        results[name] = {**spec, "params": sum(p.numel() for p in models[name].parameters()),
-                         "seeds": {str(s): {"metrics": per_seed[s], **train_info[s]} for s in cfg.seeds},
+        torch.manual_seed(cfg.seeds[0])
+        model, spec = build_policy(name, cfg, doc, tokenizer)
+        model.load_state_dict(outcomes[(name, cfg.seeds[0])]["state"])
+        models[name], specs[name] = model.eval(), spec
+        per_seed = {s_: outcomes[(name, s_)]["metrics"] for s_ in cfg.seeds}
+        results[name] = {**spec, "params": sum(p.numel() for p in model.parameters()),
+                         "seeds": {str(s_): {"metrics": per_seed[s_], **outcomes[(name, s_)]["info"]} for s_ in cfg.seeds},
                          "summary": summarise(per_seed)}
     stages["policies_s"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -422,10 +529,11 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
         "benchmark": "policy",
         "config": cfg.to_dict(),
         "machine": machine(),
-        "scenes": {"trained": train_scenes, "scored": heldout,
+        "scenes": {"trained": train_scenes, "scored": heldout, "policy_validation": val_scenes,
                    "scenario_of": {s["name"]: s["scenario"] for s in scen["scenes"]},
                    "autoencoder_trained_on": json.loads((run / "config.json").read_text()).get("train_scenes")},
-        "anchors": {"trained": int(len(data.train_idx)), "scored": int(len(data.test_idx)),
+        "anchors": {"trained": int(len(data.train_idx)), "validation": int(len(data.val_idx)),
+                    "scored": int(len(data.test_idx)),
                     "scored_by_scenario": {s: scored.count(s) for s in sorted(set(scored))}},
         "paths": {"data": str(data_dir), "shards": str(shards), "autoencoder": str(ckpt)},
         "tokenizer_floor": group_metrics({"single": floor, "min_k": floor}, scored),
