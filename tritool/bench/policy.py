@@ -50,16 +50,17 @@ class PolicyBenchConfig:
     heldout: int = 20  # the last scenes of the set (the five scenarios in turn, so balanced when a multiple of 5)
     data_seed: int = 0
     frames: int = 71
+    anchor_stride: int = 2  # every 2nd anchor frame of a scene (10, 12, .., 20): neighbours are near copies
     image_hw: tuple[int, int] = (48, 72)  # rendered and autoencoder input size
     cameras: tuple[str, ...] = ("CAM_FRONT_WIDE", "CAM_FRONT_TELE", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
     grid: tuple[int, int, int] = (48, 48, 24)
-    ae_steps: int = 1200
+    ae_steps: int = 800
     ae_overrides: list[str] = field(default_factory=list)
     variants: tuple[str, ...] = VARIANTS
     seeds: tuple[int, ...] = (0, 1, 2)
-    steps: int = 300
-    batch: int = 16
-    lr: float = 1e-3
+    steps: int = 500
+    batch: int = 8
+    lr: float = 2e-3
     weight_decay: float = 0.01
     token_dropout: float = 0.0  # training-time dropout of whole sensor tokens (the same for every variant)
     eval_every: int = 50  # steps between validation losses (the best step's weights are kept)
@@ -448,6 +449,8 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
 
     for v in cfg.variants:
         variant_spec(v, cfg)  # bad names / patch sizes fail before any work
+    if cfg.anchor_stride < 1 or cfg.steps < 1 or cfg.batch < 1:
+        raise TritoolError("anchor_stride, steps and batch must be >= 1")
     if not 1 <= cfg.heldout < cfg.scenes:
         raise TritoolError(f"--heldout must be between 1 and scenes - 1 ({cfg.scenes - 1}), got {cfg.heldout}")
     if cfg.threads:
@@ -484,8 +487,9 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     stages["autoencoder_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    tokens_path = work / f"tokens-{run.name[3:]}.pt"
-    doc = encode_anchors(ckpt, shards, scen["scenes"], tokens_path, log)
+    tokens_path = work / f"tokens-{fingerprint([run.name, cfg.anchor_stride])}.pt"
+    anchored = [{**s_, "anchor_frames": s_["anchor_frames"][::cfg.anchor_stride]} for s_ in scen["scenes"]]
+    doc = encode_anchors(ckpt, shards, anchored, tokens_path, log)
     doc["shards"] = str(shards)
     stages["encode_s"] = time.perf_counter() - t
 
