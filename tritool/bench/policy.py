@@ -14,7 +14,9 @@ trajectory plus one timestep of sensor tokens from the 4 front cameras, with the
   policy on the (frozen, precomputed) 160 image tokens per camera.
 
 Same steps, batches, data and seeds for every variant. The autoencoder and every policy train only on the
-training scenes; all numbers are on held-out scenes, listed with the trained ones in the output. Timing:
+training scenes; every 10th training scene is the policies' validation scene (not fitted on; the weights of
+the step with the lowest validation loss, checked every 50 steps, are kept, the same rule for every variant);
+all numbers are on held-out scenes, listed with the trained ones in the output. Timing:
 tokenizer (image encoder + lifting, or encoder + pooling, then the policy's sensor adapter) and prefill
 (the decoder over sensor tokens + past token), batch 1, medians, in one process, as ratios to patch-160.
 """
