@@ -42,17 +42,6 @@ def test_trajectory_targets_by_hand():
     assert short["valid"].tolist() == [True, True, True, True, False, False]
 
 
-def test_trajectory_fallback_refuses_frames_off_the_grid(monkeypatch):
-    import tritool.tokens.trajectory as traj
-
-    monkeypatch.delattr(traj, "sample_trajectory", raising=False)
-    poses = np.stack([np.eye(4)] * 3)
-    with pytest.raises(TritoolError, match="apart"):
-        sample_ego_trajectory(np.array([0, 100_000_000, 250_000_000]), poses, 100_000_000, 1, 1)
-    with pytest.raises(TritoolError, match="t0"):
-        sample_ego_trajectory(np.array([0, 100_000_000, 200_000_000]), poses, 150_000_000, 1, 1)
-
-
 # ------------------------------------------------------------------------------------ trajectory tokens
 def test_trajectory_tokens_by_hand():
     tk = TrajectoryTokenizer()

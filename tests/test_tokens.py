@@ -8,10 +8,11 @@ from typer.testing import CliRunner
 from tritool.cli.app import app
 from tritool.errors import TritoolError
 from tritool.geometry.se3 import make_T, quat_wxyz_to_R
-from tritool.model.triplane import Triplane
+from tritool.geometry.grid import GridSpec
+from tritool.model.triplane import Triplane, sample_triplane
 from tritool.tokens.budget import token_budget
 from tritool.tokens.patchify import TokenLayout, TriplaneTokenizer, patchify_plane, patchify_triplane, unpatchify_plane
-from tritool.tokens.trajectory import relative_trajectory
+from tritool.tokens.trajectory import sample_trajectory
 
 
 @pytest.mark.parametrize("patch,half,per_plane,total,per_image", [
@@ -66,13 +67,29 @@ def test_patchify_round_trip_and_marker():
 
 
 def test_halfplane_drops_exactly_x_negative_half():
-    D = 1
-    xy = torch.arange(8 * 4, dtype=torch.float32).reshape(1, 1, 8, 4)  # value = 4*x_cell + y_cell
-    layout = TokenLayout((8, 4, 4), (2, 2, 2), True, D)
-    toks = patchify_plane(xy, 2, 2, *layout.plane("xy")[:2])
-    kept = toks.reshape(-1).tolist()
-    assert sorted(kept) == list(range(16, 32))  # x cells 4..7 (ego x >= 0) only
-    assert [t for t in layout.table() if t[0] == "xy"][0] == ("xy", 2, 0)
+    """Halfplane keeps exactly the cells whose centre has ego x >= 0, per GridSpec (the paper grid): planes
+    hold each cell centre's ego x, the renderer's sampler reads that value back at an ego point (so rows
+    really are ego x in the convention the model uses), and the kept tokens carry all x >= 0 cells only."""
+    from tritool.geometry.grid import cell_centers_ego, ego_to_normalized
+
+    spec = GridSpec.paper()
+    Sx, Sy, Sz = spec.shape
+    x_centre = torch.from_numpy(cell_centers_ego(spec)[..., 0]).float()  # (Sx, Sy, Sz) ego x of each cell centre
+    planes = Triplane(x_centre[:, :, 0][None, None], x_centre[:, 0, :][None, None], torch.zeros(1, 1, Sy, Sz))
+    # read back through the sampler at ego points (a cell centre at +0.5 m and at -20.5 m): rows are ego x
+    pts = torch.tensor([[[0.5, 3.5, 1.25], [-20.5, -7.5, 1.25]]])
+    n = ego_to_normalized(pts, spec)
+    ones = planes._replace(yz=torch.ones(1, 1, Sy, Sz))
+    for probe in (ones._replace(xz=torch.ones(1, 1, Sx, Sz)), ones._replace(xy=torch.ones(1, 1, Sx, Sy))):
+        torch.testing.assert_close(sample_triplane(probe, n).flatten(), torch.tensor([0.5, -20.5]))
+    layout = TokenLayout(spec.shape, (8, 8, 8), True, 1)
+    toks = patchify_triplane(planes, layout)
+    for name, plane in (("xy", planes.xy), ("xz", planes.xz)):
+        kept = toks[name].reshape(-1)
+        assert bool((kept >= 0).all())  # nothing behind the ego
+        assert kept.numel() == int((plane >= 0).sum()) == plane.numel() // 2  # and all of the front half
+        assert sorted(kept.tolist()) == sorted(plane[plane >= 0].tolist())
+    assert [t for t in layout.table() if t[0] == "xy"][0] == ("xy", Sx // 8 // 2, 0)
 
 
 def test_tokenizer_shapes():
@@ -83,11 +100,12 @@ def test_tokenizer_shapes():
     assert out.shape == (2, sum(layout.counts().values()), 16) and tok.positions.shape == (out.shape[1], 3)
 
 
-def test_relative_trajectory_hand_case():
-    # Ego drives +y in the world at 1 m/frame, heading +90° (facing +y): in the ego frame the future is +x.
+def test_trajectory_of_an_ego_heading_along_world_y():
+    # Ego drives +y in the world at 1 m per 0.1 s, heading +90 deg (facing +y): in the ego frame the future is +x.
     R = quat_wxyz_to_R([math.sqrt(0.5), 0, 0, math.sqrt(0.5)])
     poses = np.stack([make_T(R, [5.0, float(i), 0.0]) for i in range(5)])
-    tr = relative_trajectory(poses, 1, past=2, future=4)  # frames -1 .. 5 around frame 1; 0..4 exist
+    stamps = 1_000_000_000 + np.arange(5, dtype=np.int64) * 100_000_000
+    tr = sample_trajectory(stamps, poses, int(stamps[1]), past_steps=2, future_steps=4)  # -0.3 .. +0.4 s
     assert tr["valid"].tolist() == [False, True, True, True, True, True, False]
     np.testing.assert_allclose(tr["xy"][1:6], [[-1, 0], [0, 0], [1, 0], [2, 0], [3, 0]], atol=1e-12)
     np.testing.assert_allclose(tr["yaw"][1:6], 0, atol=1e-12)

@@ -387,12 +387,12 @@ def time_variants(models: dict, specs: dict, ckpt: Path, doc: dict, data: Sample
     policy's sensor adapter; prefill = the decoder over sensor + past tokens. Medians of cfg.timing_repeats."""
     from tritool.bench.policy_data import patch_tokens
     from tritool.data.dataset import FrameDataset
-    from tritool.engine.train import load_model
+    from tritool.engine.checkpoint import load_model
 
     ae, mcfg, _ = load_model(ckpt, "cpu")
     i = int(data.test_idx[0])
-    ds = FrameDataset(Path(doc["shards"]), split="all", cameras="all", image_hw=tuple(mcfg.model.image_hw),
-                      scenes=[doc["scene"][i]])
+    ds = FrameDataset(Path(doc["shards"]), split=None, cameras="all", image_hw=tuple(mcfg.model.image_hw),
+                      scenes=[doc["scene"][i]], motion_compensation=mcfg.train.motion_compensation)
     item = next(ds[j] for j, r in enumerate(ds.refs) if r.frame_index == doc["frame_index"][i])
     imgs, K, T = item["images"][None], item["K"][None], item["T_ego_cam"][None]
     reps, warm = cfg.timing_repeats, 1

@@ -31,32 +31,13 @@ PATCH_TOKENS_PER_IMAGE = 160
 # ----------------------------------------------------------------------------------- trajectories
 def sample_ego_trajectory(timestamps_ns, T_world_ego, t0_ns: int, past_steps: int, future_steps: int,
                           dt_ns: int = 100_000_000) -> dict:
-    """The one place the benchmark samples ego trajectories (SPEC §1: in time, ego frame at t0).
+    """The one place the benchmark samples ego trajectories: `tritool.tokens.trajectory.sample_trajectory`
+    (the same rule as export-tokens: waypoint k at t0 + (k - past_steps) dt in the ego frame at t0; xy (S, 2),
+    yaw (S,), valid (S,), t_ns (S,))."""
+    from tritool.tokens.trajectory import sample_trajectory
 
-    Calls `tritool.tokens.trajectory.sample_trajectory` (waypoint k at t0 + (k - past_steps) dt; xy (S, 2),
-    yaw (S,), valid (S,), t_ns (S,)). Until that function exists, falls back to `relative_trajectory` over
-    frames, which is the same thing when the frames lie exactly on the t0 + k dt grid (the planning scenes
-    do; anything else is refused here rather than silently re-timed).
-    """
-    try:
-        from tritool.tokens.trajectory import sample_trajectory
-    except ImportError:
-        sample_trajectory = None
-    ts = np.asarray(timestamps_ns, dtype=np.int64)
-    T = np.asarray(T_world_ego, dtype=np.float64)
-    if sample_trajectory is not None:
-        return sample_trajectory(ts, T, int(t0_ns), past_steps, future_steps, dt_ns=dt_ns)
-    from tritool.tokens.trajectory import relative_trajectory
-
-    hit = np.flatnonzero(ts == int(t0_ns))
-    if len(hit) != 1:
-        raise TritoolError(f"t0 {t0_ns} ns is not one frame's timestamp (fallback trajectory sampling)")
-    i = int(hit[0])
-    if len(ts) > 1 and np.any(np.diff(ts) != dt_ns):
-        raise TritoolError(f"frames are not exactly {dt_ns} ns apart (fallback trajectory sampling needs that)")
-    out = relative_trajectory(T, i, past_steps, future_steps)
-    out["t_ns"] = int(t0_ns) + (np.arange(past_steps + 1 + future_steps, dtype=np.int64) - past_steps) * dt_ns
-    return out
+    return sample_trajectory(np.asarray(timestamps_ns, dtype=np.int64), np.asarray(T_world_ego, dtype=np.float64),
+                             int(t0_ns), past_steps, future_steps, dt_ns=dt_ns)
 
 
 # ----------------------------------------------------------------------------------- fingerprints
@@ -121,7 +102,8 @@ def ensure_shards(data_dir: Path, shards: Path, heldout: list[str], log) -> Path
 
 def ensure_autoencoder(shards: Path, run: Path, fit_cfg, heldout: list[str], log) -> Path:
     from tritool.engine.config import fit_config_to_dict
-    from tritool.engine.train import FINAL, checkpoints, fit
+    from tritool.engine.checkpoint import FINAL, checkpoints
+    from tritool.engine.train import fit
 
     want = fit_config_to_dict(fit_cfg)
     if (run / "config.json").is_file():
@@ -150,8 +132,9 @@ def encode_anchors(ckpt: Path, shards: Path, scenes: list[dict], out: Path, log,
     "patch" (A, N*160, C), "cameras", "checkpoint_sha256"}; cached in `out` (torch.save of tensors and lists,
     read back with weights_only=True)."""
     from tritool.data.dataset import FrameDataset
+    from tritool.atomic import atomic_path
     from tritool.data.shards import ShardSet, sha256_file
-    from tritool.engine.train import load_model
+    from tritool.engine.checkpoint import load_model
 
     ck_sha = sha256_file(ckpt)
     key = fingerprint({"ckpt": ck_sha, "scenes": [(s["name"], s["anchor_frames"]) for s in scenes],
@@ -165,8 +148,8 @@ def encode_anchors(ckpt: Path, shards: Path, scenes: list[dict], out: Path, log,
             log(f"tokens: reusing {out}")
             return cached
     model, cfg, _ = load_model(ckpt, "cpu")
-    ds = FrameDataset(shards, split="all", cameras="all", image_hw=tuple(cfg.model.image_hw),
-                      scenes=[s["name"] for s in scenes])
+    ds = FrameDataset(shards, split=None, cameras="all", image_hw=tuple(cfg.model.image_hw),
+                      scenes=[s["name"] for s in scenes], motion_compensation=cfg.train.motion_compensation)
     index = {(r.scene, r.frame_index): i for i, r in enumerate(ds.refs)}
     shard_set = ShardSet(shards)
     rows = {k: [] for k in ("scene", "scenario", "frame_index", "xy", "yaw", "planes_xy", "planes_xz", "planes_yz",
@@ -206,8 +189,7 @@ def encode_anchors(ckpt: Path, shards: Path, scenes: list[dict], out: Path, log,
     doc.update(key=key, cameras=list(ds.cameras), checkpoint_sha256=ck_sha, image_hw=list(cfg.model.image_hw),
                grid=list(model.grid_spec.shape), feat_dim=int(cfg.model.feat_dim),
                encoder_channels=int(model.encoder.out_channels))
-    tmp = out.with_name(out.name + ".tmp")
-    torch.save(doc, tmp)
-    tmp.replace(out)
+    with atomic_path(out) as tmp:
+        torch.save(doc, tmp)
     log(f"tokens: encoded {len(doc['scene'])} anchor frames -> {out}")
     return doc

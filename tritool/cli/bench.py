@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from tritool.cli.common import console, out, split_list, user_errors
+from tritool.cli.common import console, out, shown, split_list, user_errors
 
 bench_app = typer.Typer(help="Benchmarks (numbers from this machine; ratios against a baseline in the same process).",
                         no_args_is_help=True)
@@ -49,7 +49,7 @@ def prefill_cmd(
             write_json_atomic(out_file, res)
             png = out_file.with_suffix(".png")
             bar_chart(res, png)
-            console.print(f"wrote {out_file} and {png}")
+            console.print(shown(f"wrote {out_file} and {png}"), soft_wrap=True)
 
 
 @bench_app.command("policy")
@@ -104,6 +104,6 @@ def policy_cmd(
                 t.add_row(*row)
             out.print(t)
         paths = write_outputs(res, out_file or work / "policy.json")
-        console.print(f"trained on {len(res['scenes']['trained'])} scenes, scored {len(res['scenes']['scored'])} "
+        console.print(shown(f"trained on {len(res['scenes']['trained'])} scenes, scored {len(res['scenes']['scored'])} "
                       f"held-out scenes; wall {res['wall_s']:.0f} s, CPU {res['cpu_s']:.0f} s; wrote "
-                      f"{paths['json']}, {paths['table']}, {paths['figure']}")
+                      f"{paths['json']}, {paths['table']}, {paths['figure']}"), soft_wrap=True)

@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from tritool.cli.common import console, out, progress, split_list, user_errors
+from tritool.cli.common import console, out, progress, shown, split_list, user_errors
 
 
 def eval_cmd(
@@ -16,38 +16,54 @@ def eval_cmd(
     data: Path = typer.Option(..., "--data", help="Shards directory."),
     cams: List[str] = typer.Option(["all"], "--cams", help="Camera set: a count, all, or NAME,NAME; repeatable."),
     resolution: Optional[str] = typer.Option(None, help="HxW[,HxW...] render resolutions (default: training size)."),
-    split: str = typer.Option("val", help="val (held-out scenes) | train | all."),
+    split: str = typer.Option("heldout", help="heldout (alias val): the scenes the run held out | train: scenes it "
+                                               "trained on (labelled train everywhere)."),
+    scenes: Optional[str] = typer.Option(None, help="Only these scenes (NAME,NAME); trained ones need --split train."),
     limit: Optional[int] = typer.Option(None, help="At most this many frames."),
     lpips: bool = typer.Option(False, "--lpips", help="Also LPIPS-alex (needs the offline AlexNet weights)."),
     masks: Optional[Path] = typer.Option(None, help="Folder of <CAMERA>.png masks; non-zero pixels are excluded."),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="Where metrics.json/per_image.csv go (default RUN_DIR/eval)."),
     report: Optional[Path] = typer.Option(None, "--report", help="Write PNG grids, plane PCA and index.html here."),
     device: str = typer.Option("cpu", help="cpu | cuda"),
+    no_verify: bool = typer.Option(False, "--no-verify", help="Skip checking each shard against the sha256 its "
+                                   "manifest records (done once per shard before its first read)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader processes decoding frames "
+                                          "(default: min(4, cores - 1))."),
+    max_image_pixels: int = typer.Option(64_000_000, "--max-image-pixels",
+                                         help="Refuse images whose header claims more pixels."),
 ):
     """PSNR/SSIM(/LPIPS) per camera set, resolution and camera on held-out frames, with baselines."""
     from tritool.data.dataset import parse_hw
-    from tritool.engine.evaluate import EvalRequest, evaluate
+    from tritool.data.shards import verifying_shards
+    from tritool.engine.evaluate import EvalRequest, check_output_dir, eval_output_dir, evaluate
     from tritool.metrics.report import per_camera_table, summary_table, write_outputs, write_report
 
-    with user_errors():
+    with user_errors(), verifying_shards(not no_verify):
         resolutions = [parse_hw(r) for r in split_list(resolution)] if resolution else None
-        req = EvalRequest(cam_sets=list(cams), resolutions=resolutions, split=split, limit=limit, lpips=lpips,
-                          masks_dir=masks, report_dir=report)
+        req = EvalRequest(cam_sets=list(cams), resolutions=resolutions, split=split, scenes=split_list(scenes),
+                          limit=limit, lpips=lpips, masks_dir=masks, report_dir=report, workers=workers,
+                          max_image_pixels=max_image_pixels)
+        target = eval_output_dir(run_dir, out_dir)
+        check_output_dir(target, "--out")  # before any rendering, not after it
+        if report is not None:
+            check_output_dir(report, "--report")
         t0 = time.perf_counter()
         with progress(transient=True) as bar:
             task = bar.add_task("eval", total=None, info="")
             result, pictures = evaluate(run_dir, data, req, device=device,
                                         on_progress=lambda d, t: bar.update(task, completed=d, total=t))
-        target = out_dir or (run_dir / "eval" if run_dir.is_dir() else run_dir.parent / "eval")
         mpath, cpath = write_outputs(result, target)
-        out.print(summary_table(result["summary"], split))
-        out.print(per_camera_table(result["summary"]))
+        out.print(summary_table(result["summary"], result["split"]))
+        cams_table = per_camera_table(result["summary"])
+        cams_table.title = f"{cams_table.title} on split '{result['split']}'"  # both tables name the split
+        out.print(cams_table)
         secs = [f for f in result["frame_seconds"]]
         if secs:
             worst = max(secs, key=lambda f: f["cams"])
             console.print(f"render time per frame: {worst['seconds']:.2f} s for {worst['cams']} cameras at {worst['resolution']}")
-        console.print(f"split '{split}': scenes {', '.join(result['scenes'])}; wrote {mpath} and {cpath} "
-                      f"({time.perf_counter() - t0:.1f} s)")
+        console.print(shown(f"split '{result['split']}': scenes {', '.join(result['scenes'])} (the run trained on "
+                            f"{', '.join(result['train_scenes'])}); wrote {mpath} and {cpath} "
+                            f"({time.perf_counter() - t0:.1f} s)"), soft_wrap=True)
         if report is not None:
             index = write_report(result, pictures, report)
-            console.print(f"report: {index}")
+            console.print(shown("report: ", index), soft_wrap=True)

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from tritool.cli.common import console, progress, split_list, user_errors
+from tritool.cli.common import console, progress, shown, split_list, user_errors
 
 
 def ingest_cmd(
@@ -25,8 +25,15 @@ def ingest_cmd(
     val_fraction: float = typer.Option(0.2, help="Fraction of scenes held out when --val-scenes is not given."),
     max_shard_mb: float = typer.Option(512.0, help="Shard size limit (MB)."),
     camera_map: Optional[str] = typer.Option(None, help="MCAP: topic=NAME,... to override camera naming."),
-    vehicle_frame: Optional[str] = typer.Option(None, help="MCAP: vehicle frame id (default base_link)."),
+    vehicle_frame: Optional[str] = typer.Option(
+        None, help="MCAP: vehicle frame id (default: base_link if in the TF tree, else the cameras' deepest common "
+                   "ancestor below map/world/odom)."),
     tolerance_ms: Optional[float] = typer.Option(None, help="MCAP: max spread of camera stamps in one frame."),
+    max_chunk_mb: Optional[float] = typer.Option(None, help="MCAP: most decompressed chunk data held at once "
+                                                 "(default 256 MB); larger chunks are refused."),
+    max_image_pixels: int = typer.Option(64_000_000, help="Images (and depth PNGs) with more pixels are refused."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo units that --out holds from other inputs or "
+                                   "options (default: refuse, naming the option that differs)."),
 ):
     """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
     from tritool.data.ingest import IngestOptions, ingest, parse_part
@@ -44,9 +51,11 @@ def ingest_cmd(
             options["vehicle_frame"] = vehicle_frame
         if tolerance_ms is not None:
             options["tolerance_ms"] = tolerance_ms
+        if max_chunk_mb is not None:
+            options["max_chunk_mb"] = max_chunk_mb
         src = open_source(source, format, **{k: v for k, v in options.items() if v is not None})
         if format == "auto":
-            console.print(f"detected layout: [bold]{src.format}[/] ({source})")
+            console.print(shown("detected layout: ", (src.format, "bold"), f" ({source})"), soft_wrap=True)
         opts = IngestOptions(
             workers=workers,
             part=parse_part(part),
@@ -54,6 +63,8 @@ def ingest_cmd(
             max_shard_bytes=int(max_shard_mb * 1024 * 1024),
             val_fraction=val_fraction,
             val_scenes=split_list(val_scenes),
+            max_image_pixels=max_image_pixels,
+            overwrite=overwrite,
         )
         with progress() as bar:
             task = bar.add_task("ingest", total=None, info="")
@@ -65,14 +76,14 @@ def ingest_cmd(
 
             manifest = ingest(src, out, opts, report)
         t = manifest["totals"]
-        console.print(
+        console.print(shown(
             f"wrote {t['frames']} frames in {t['shards']} shards ({t['bytes'] / 1e6:.1f} MB), "
             f"{len(manifest['scenes'])} scenes, cameras {[c['name'] for c in manifest['rig']]} -> {out}"
-        )
+        ), soft_wrap=True)
         if manifest["skipped"]:
             console.print(f"[yellow]skipped {len(manifest['skipped'])} bad records[/] (listed in manifest.json):")
             for s in manifest["skipped"][:10]:
-                console.print(f"  {s['where']}: {s['reason']}", highlight=False)
+                console.print(shown(f"  {s['where']}: {s['reason']}"), soft_wrap=True)
 
 
 def merge_cmd(
@@ -89,4 +100,5 @@ def merge_cmd(
 
     with user_errors():
         m = merge_manifests(dirs, out, shlex.join(["tritool", *sys.argv[1:]]), val_fraction, split_list(val_scenes))
-        console.print(f"merged {len(dirs)} manifests: {m['totals']['frames']} frames, {len(m['scenes'])} scenes -> {out}")
+        console.print(shown(f"merged {len(dirs)} manifests: {m['totals']['frames']} frames, {len(m['scenes'])} scenes -> ",
+                            out), soft_wrap=True)

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from tritool.cli.common import console, progress, user_errors
+from tritool.cli.common import console, progress, shown, user_errors
 
 
 def sample_data_cmd(
@@ -33,7 +33,8 @@ def sample_data_cmd(
             from tritool.data.synthetic import write_sample_data
 
             summary = write_sample_data(out, workers=workers)
-            console.print(f"wrote sample data to {out}: {summary}")
+            console.print(shown(summary if isinstance(summary, str) else f"wrote sample data to {out}: {summary}"),
+                          soft_wrap=True)
             return
         if scenario != "planning":
             raise TritoolError(f"--scenario must be sample or planning, got {scenario!r}")
@@ -49,6 +50,6 @@ def sample_data_cmd(
             task = bar.add_task("render", total=scenes, info="")
             summary = write_planning_data(out, cfg, workers=workers,
                                           progress=lambda done, total: bar.update(task, completed=done))
-        console.print(f"wrote {summary['scenes']} planning scenes ({summary['images']} images, "
+        console.print(shown(f"wrote {summary['scenes']} planning scenes ({summary['images']} images, "
                       f"{summary['images_per_s']:.0f} images/s rendered) to {summary['path']}; labels in "
-                      f"{summary['scenarios_json']}; scenarios {summary['scenario_counts']}")
+                      f"{summary['scenarios_json']}; scenarios {summary['scenario_counts']}"), soft_wrap=True)

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from tritool.cli.common import console, out, progress, user_errors
+from tritool.cli.common import console, out, progress, shown, user_errors
 from tritool.errors import TritoolError
 
 
@@ -32,8 +32,10 @@ def tokens_info_cmd(
     from tritool.tokens.budget import token_budget
 
     with user_errors():
-        b = token_budget(_triple(grid, "--grid"), _triple(patch, "--patch"), halfplane, cams)
-        t = Table(title=f"grid {grid}, patch {patch}{', halfplane' if halfplane else ''}, {cams} cameras")
+        g, p = _triple(grid, "--grid"), _triple(patch, "--patch")
+        b = token_budget(g, p, halfplane, cams)
+        t = Table(title=f"grid {','.join(map(str, g))}, patch {','.join(map(str, p))}"
+                        f"{', halfplane' if halfplane else ''}, {cams} cameras")
         t.add_column("")
         t.add_column("tokens", justify="right")
         for p, n in b["per_plane"].items():
@@ -57,9 +59,22 @@ def export_cmd(
     split: str = typer.Option("all", help="all | train | val."),
     past_s: float = typer.Option(1.0, help="Seconds of past ego trajectory per row."),
     future_s: float = typer.Option(5.0, help="Seconds of future ego trajectory per row."),
-    workers: int = typer.Option(1),
+    traj_rate: float = typer.Option(10.0, "--traj-rate", help="Trajectory waypoints per second (HZ), at exact "
+                                    "times t0 + k/HZ, the ego pose interpolated between frames."),
+    traj_tolerance_ms: Optional[float] = typer.Option(
+        None, "--traj-tolerance-ms", help="Longest gap between frames that a waypoint is interpolated across "
+        "(default: 2.5x each scene's median frame interval); beyond it the waypoint is invalid."),
+    workers: int = typer.Option(1, help="Processes, one scene each."),
+    loader_workers: Optional[int] = typer.Option(None, "--loader-workers", help="DataLoader processes decoding "
+                                                 "frames inside each (default: min(4, cores - 1); 0 with --workers > 1)."),
+    max_image_pixels: int = typer.Option(64_000_000, "--max-image-pixels",
+                                         help="Refuse images whose header claims more pixels."),
     part: str = typer.Option("1/1", help="K/N slice of the scenes (one per machine)."),
     device: str = typer.Option("cpu"),
+    no_verify: bool = typer.Option(False, "--no-verify", help="Skip checking each shard against the sha256 its "
+                                   "manifest records (done once per shard before its first read)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo scenes that --out holds from another checkpoint, "
+                                   "data or options (default: refuse, naming the option that differs)."),
 ):
     """Encode every frame into a triplane and write token shards + tokens_manifest.json."""
     from tritool.data.ingest import parse_part
@@ -67,11 +82,14 @@ def export_cmd(
 
     with user_errors():
         opts = ExportOptions(patch=_triple(patch, "--patch"), halfplane=halfplane, mode=mode, dtype=dtype, cams=cams,
-                             split=split, past_s=past_s, future_s=future_s, workers=workers, part=parse_part(part),
-                             device=device)
+                             split=split, past_s=past_s, future_s=future_s, traj_rate_hz=traj_rate,
+                             traj_tolerance_ms=traj_tolerance_ms, workers=workers, part=parse_part(part),
+                             device=device, verify=not no_verify, overwrite=overwrite,
+                             loader_workers=loader_workers, max_image_pixels=max_image_pixels)
         with progress() as bar:
             task = bar.add_task("export", total=None, info="")
             m = export_tokens(run_dir, data, out_dir, opts,
                               lambda u, d, t: bar.update(task, completed=d, total=t, info="" if u == "skip" else u))
-        console.print(f"wrote {m['totals']['frames']} frames x {m['totals']['tokens_per_frame']} tokens "
-                      f"({mode}, patch {patch}{', halfplane' if halfplane else ''}) in {m['totals']['shards']} shards -> {out_dir}")
+        console.print(shown(f"wrote {m['totals']['frames']} frames x {m['totals']['tokens_per_frame']} tokens ({mode}, "
+                            f"patch {patch}{', halfplane' if halfplane else ''}) in {m['totals']['shards']} shards -> ",
+                            out_dir), soft_wrap=True)

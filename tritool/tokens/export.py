@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import shlex
 import sys
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -17,13 +17,16 @@ import pyarrow as pa
 import torch
 
 from tritool import __version__
-from tritool.atomic import remove_stale_tmp, write_json_atomic
-from tritool.data.dataset import load_view, resolve_cameras
-from tritool.data.shards import ShardSet, ShardWriter, manifest_hash, read_part, sha256_file, write_part
+from tritool.atomic import write_json_atomic
+from tritool.data.dataset import frame_loader, resolve_cameras
+from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
+from tritool.data.shards import (ShardSet, ShardWriter, check_other_parts, manifest_hash, read_part, sha256_file,
+                                 write_part, writes_output_folder)
 from tritool.errors import TritoolError
 from tritool.tokens.budget import PLANES
 from tritool.tokens.patchify import TokenLayout, patchify_plane, patchify_triplane
-from tritool.tokens.trajectory import frame_rate_hz, relative_trajectory
+from tritool.tokens.trajectory import (DEFAULT_DT_NS, INTERPOLATION, TOLERANCE_RULE, default_tolerance_ns,
+                                       frame_rate_hz, sample_trajectory)
 
 TOKENS_FORMAT = "tritool-tokens"
 TOKENS_VERSION = 1
@@ -40,10 +43,31 @@ class ExportOptions:
     split: str = "all"
     past_s: float = 1.0
     future_s: float = 5.0
-    workers: int = 1
+    traj_rate_hz: float = 1e9 / DEFAULT_DT_NS  # waypoints per second (the paper's 10 Hz)
+    traj_tolerance_ms: float | None = None  # None: 2.5 x each scene's median frame interval
+    workers: int = 1  # processes, one scene each
+    loader_workers: int | None = None  # DataLoader processes decoding frames inside each (None: automatic, 0 with workers > 1)
+    max_image_pixels: int | None = DEFAULT_MAX_IMAGE_PIXELS  # decoding refuses images whose header claims more
     part: tuple[int, int] = (1, 1)
     device: str = "cpu"
+    verify: bool = True  # source shards against their manifest's sha256 (--no-verify: not)
+    overwrite: bool = False  # redo scenes whose part record another export (other options) made
     command: str = field(default_factory=lambda: shlex.join(["tritool", *sys.argv[1:]]))
+
+
+# ExportOptions fields that choose which scenes, where, or how fast, not what a token row holds.
+_NOT_IN_FINGERPRINT = ("split", "workers", "part", "device", "verify", "overwrite", "command")
+
+
+def export_fingerprint(opts: ExportOptions, cams: list[str], traj: TrajectorySpec, checkpoint_sha256: str,
+                       source_manifest_sha256: str) -> dict:
+    """What every token part record carries and a rerun compares (shards.read_part): the token format, the
+    checkpoint and source manifest hashes, the resolved cameras and trajectory spec, and every other
+    ExportOptions field (patch, halfplane, mode, dtype, trajectory options, ...) but _NOT_IN_FINGERPRINT."""
+    fp = {k: v for k, v in asdict(opts).items() if k not in _NOT_IN_FINGERPRINT}
+    fp.update(format=f"{TOKENS_FORMAT}/{TOKENS_VERSION}", cams=list(cams), trajectory=asdict(traj),
+              checkpoint_sha256=checkpoint_sha256, source_manifest_sha256=source_manifest_sha256)
+    return fp
 
 
 def token_schema(layout: TokenLayout, mode: str, dtype: str, steps: int) -> pa.Schema:
@@ -80,36 +104,65 @@ def _to_row(r: TokenRow) -> dict:
     return r.values
 
 
-def _steps(rate_hz: float, opts: ExportOptions) -> tuple[int, int]:
-    return int(round(opts.past_s * rate_hz)), int(round(opts.future_s * rate_hz))
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """How every row's trajectory is sampled: waypoint k at timestamp_ns + (k - past_steps) * dt_ns."""
+
+    dt_ns: int
+    past_steps: int
+    future_steps: int
+    tolerance_ns: int | None  # None: default_tolerance_ns of each scene
+
+
+def trajectory_spec(opts: ExportOptions) -> TrajectorySpec:
+    """Fixed column lengths from --past-s / --future-s and --traj-rate: each a whole number of steps."""
+    rate = float(opts.traj_rate_hz)
+    if not (np.isfinite(rate) and rate > 0):
+        raise TritoolError(f"--traj-rate must be a positive number of waypoints per second, got {opts.traj_rate_hz!r}")
+    steps = []
+    for flag, secs in (("--past-s", opts.past_s), ("--future-s", opts.future_s)):
+        n = float(secs) * rate
+        if not (np.isfinite(n) and n >= 0) or abs(n - round(n)) > 1e-6:
+            raise TritoolError(f"{flag} {secs:g} is not a whole number of waypoints at --traj-rate {rate:g} "
+                               f"(steps of {1 / rate:g} s)")
+        steps.append(int(round(n)))
+    tol = opts.traj_tolerance_ms
+    if tol is not None and not (np.isfinite(tol) and tol >= 0):
+        raise TritoolError(f"--traj-tolerance-ms must be >= 0, got {tol!r}")
+    return TrajectorySpec(int(round(1e9 / rate)), steps[0], steps[1], None if tol is None else int(round(tol * 1e6)))
 
 
 def export_scene(model, cfg, data: Path, scene: str, out_dir: Path, opts: ExportOptions,
-                 steps: tuple[int, int]) -> dict:
+                 traj: TrajectorySpec, fingerprint: dict | None = None) -> dict:
     """Token shards + part record of one scene; model / cfg as `load_model` returns them (on the CPU: moved
     to opts.device here, a no-op after the first scene of a process)."""
     model = model.to(opts.device)
-    ds = ShardSet(data)
+    ds = ShardSet(data, verify=opts.verify)
     cams = resolve_cameras(ds.camera_names, opts.cams)
     refs = sorted(ds.refs(scenes=[scene]), key=lambda r: r.frame_index)
-    poses = np.stack([np.asarray(ds.read_columns(r, ["T_world_ego"])["T_world_ego"]).reshape(4, 4) for r in refs])
-    past, future = steps
+    cols = [ds.read_columns(r, ["timestamp_ns", "T_world_ego"]) for r in refs]
+    stamps = np.array([c["timestamp_ns"] for c in cols], dtype=np.int64)
+    poses = np.stack([np.asarray(c["T_world_ego"], dtype=np.float64).reshape(4, 4) for c in cols])
+    past, future = traj.past_steps, traj.future_steps
     layout = TokenLayout(model.grid_spec.shape, opts.patch, opts.halfplane, cfg.model.feat_dim)
     schema = token_schema(layout, opts.mode, opts.dtype, past + 1 + future)
     writer = ShardWriter(out_dir, f"tokens-{scene}", schema=schema, to_row=_to_row)
+    loader_workers = opts.loader_workers if opts.loader_workers is not None else (0 if opts.workers > 1 else None)
+    loader = frame_loader(ds, refs, cams, tuple(cfg.model.image_hw), motion_compensation=cfg.train.motion_compensation,
+                          max_pixels=opts.max_image_pixels, workers=loader_workers, device=opts.device)
     try:
-        for i, ref in enumerate(refs):
-            frame = ds.read_frame(ref)
-            by = {c.name: c for c in frame.cameras}
-            views = [load_view(by[c], tuple(cfg.model.image_hw)) for c in cams]
-            images = torch.stack([v[0] for v in views])[None].to(opts.device)
-            K = torch.stack([v[1] for v in views])[None].to(opts.device)
-            T = torch.stack([torch.from_numpy(np.asarray(by[c].T_ego_cam)).float() for c in cams])[None].to(opts.device)
+        for i, frame in enumerate(loader):  # frame_inputs of each ref, in order
+            images = frame["images"][None].to(opts.device)
+            K = frame["K"][None].to(opts.device)
+            T = frame["T_ego_cam"][None].to(opts.device)
             with torch.no_grad():
                 planes, codes = model.encode_with_codes(images, K, T)
-            tr = relative_trajectory(poses, i, past, future)
-            values = {"scene": scene, "frame_index": frame.frame_index, "timestamp_ns": frame.timestamp_ns,
-                      "T_world_ego": frame.T_world_ego.reshape(-1).tolist(), "cameras": cams,
+            try:
+                tr = sample_trajectory(stamps, poses, int(stamps[i]), past, future, traj.dt_ns, traj.tolerance_ns)
+            except ValueError as e:  # not reached: export_tokens checked the stamps' order
+                raise TritoolError(f"scene {scene!r}: {e}", data) from None
+            values = {"scene": scene, "frame_index": frame["frame_index"], "timestamp_ns": frame["timestamp_ns"],
+                      "T_world_ego": frame["T_world_ego"].reshape(-1).tolist(), "cameras": cams,
                       "traj_xy": tr["xy"].reshape(-1).tolist(), "traj_yaw": tr["yaw"].tolist(),
                       "traj_valid": tr["valid"].tolist()}
             if opts.mode == "continuous":
@@ -129,22 +182,39 @@ def export_scene(model, cfg, data: Path, scene: str, out_dir: Path, opts: Export
         raise
     record = {"unit": f"tokens-{scene}", "shards": shards,
               "scenes": [{"name": scene, "frames": len(refs), "t_start_ns": 0, "t_end_ns": 0}],
-              "rig": None, "skipped": []}
+              "rig": None, "skipped": [], "trajectory": asdict(traj), "fingerprint": fingerprint}
     write_part(out_dir, record)
     return record
+
+
+def _finished(out_dir: Path, scene: str, traj: TrajectorySpec, fingerprint: dict | None = None,
+              overwrite: bool = False) -> dict | None:
+    """The part record of a scene exported earlier, if its rows were sampled like this export's; one that was
+    sampled otherwise (other --traj-rate, --past-s/--future-s, --traj-tolerance-ms, or frame-counted before
+    trajectories were timed) is refused: its columns would disagree with this manifest. So is one whose
+    fingerprint (checkpoint, data, patch, dtype, ...: export_fingerprint) differs; with `overwrite` such a
+    scene is redone instead."""
+    record = read_part(out_dir, f"tokens-{scene}", verify=False)
+    if not overwrite and record is not None and record.get("trajectory") != asdict(traj):
+        raise TritoolError(f"scene {scene!r} was exported with other trajectory options "
+                           f"({record.get('trajectory', 'frame-counted')} against {asdict(traj)}); "
+                           "export into a new --out (or pass --overwrite)", out_dir)
+    return read_part(out_dir, f"tokens-{scene}", fingerprint=fingerprint, overwrite=overwrite)
 
 
 def _export_worker(model_and_cfg, args):
     return export_scene(*model_and_cfg, *args)
 
 
+@writes_output_folder("out_dir", TOKENS_MANIFEST, TOKENS_FORMAT)  # checked, locked, stale temp files removed
 def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
                   progress: Callable[[str, int, int], None] | None = None) -> dict:
     from tritool.data.ingest import run_units, select_part
     from tritool.data.sources.base import Unit
-    from tritool.engine.train import load_model
+    from tritool.engine.checkpoint import load_run
 
-    model, cfg, ckpt = load_model(run_dir, "cpu")
+    run = load_run(run_dir, "cpu")
+    model, cfg, ckpt = run.model, run.cfg, run.path
     layout = TokenLayout(model.grid_spec.shape, tuple(opts.patch), opts.halfplane, cfg.model.feat_dim)
     layout.counts()  # raises a clear error now for a patch size that does not divide a plane
     if opts.mode not in ("continuous", "discrete"):
@@ -153,7 +223,7 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
         raise TritoolError("--mode discrete needs a model trained with FSQ (tritool fit --fsq-levels 8,5,5,5)", run_dir)
     if opts.dtype not in ("float16", "float32"):
         raise TritoolError(f"--dtype must be float16 or float32, got {opts.dtype!r}")
-    ds = ShardSet(data)
+    ds = ShardSet(data, verify=opts.verify)
     for i in range(len(ds.manifest["shards"])):
         if not ds.shard_path(i).exists():
             raise TritoolError("source shard listed in the manifest is missing", ds.shard_path(i))
@@ -161,29 +231,26 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
     scenes = ds.scenes(None if opts.split == "all" else opts.split)
     if not scenes:
         raise TritoolError(f"split {opts.split!r} has no scenes", data)
-    rates = {}
+    traj = trajectory_spec(opts)  # one trajectory length for the whole export (fixed-size columns)
+    rates, tolerances = {}, {}
     for s in scenes:
-        ts = [r for r in ds.refs(scenes=[s])]
-        rates[s] = frame_rate_hz([ds.read_columns(r, ["timestamp_ns"])["timestamp_ns"] for r in ts])
-    # One trajectory length for the whole export (fixed-size columns): from the median source rate.
-    steps = _steps(float(np.median([r for r in rates.values() if r > 0] or [0.0])), opts)
+        refs = sorted(ds.refs(scenes=[s]), key=lambda r: r.frame_index)
+        stamps = np.array([ds.read_columns(r, ["timestamp_ns"])["timestamp_ns"] for r in refs], dtype=np.int64)
+        if (np.diff(stamps) <= 0).any():  # checked before any output: the trajectory needs a time order
+            k = int(np.flatnonzero(np.diff(stamps) <= 0)[0])
+            raise TritoolError(f"scene {s!r}: frame {refs[k + 1].frame_index} at {stamps[k + 1]} ns does not follow "
+                               f"frame {refs[k].frame_index} at {stamps[k]} ns (timestamps must increase)", data)
+        rates[s] = frame_rate_hz(stamps)
+        tolerances[s] = default_tolerance_ns(stamps) if traj.tolerance_ns is None else traj.tolerance_ns
     units = select_part([Unit(id=s, scenes=(s,)) for s in scenes], opts.part)
-    out_dir = Path(out_dir)
-    created = not out_dir.exists()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    remove_stale_tmp(out_dir)
-    try:
-        records = run_units(units, lambda u: read_part(out_dir, f"tokens-{u.id}"), _export_worker,
-                            lambda u: (data, u.id, out_dir, opts, steps), opts.workers, progress,
-                            shared=(model, cfg), start_method="spawn")  # model loaded once, sent once per process
-    except BaseException:
-        if created and not any(out_dir.glob("parts/*.json")):
-            import shutil
-
-            shutil.rmtree(out_dir, ignore_errors=True)
-        raise
+    out_dir = Path(out_dir)  # created (and removed again on failure if nothing finished) by writes_output_folder
+    ckpt_sha256, source_sha256 = sha256_file(ckpt), manifest_hash(Path(data))
+    fingerprint = export_fingerprint(opts, cams, traj, ckpt_sha256, source_sha256)
+    check_other_parts(out_dir, {f"tokens-{u.id}" for u in units}, fingerprint, opts.overwrite)
+    records = run_units(units, lambda u: _finished(out_dir, u.id, traj, fingerprint, opts.overwrite), _export_worker,
+                        lambda u: (data, u.id, out_dir, opts, traj, fingerprint), opts.workers, progress,
+                        shared=(model, cfg), start_method="spawn")  # model loaded once, sent once per process
     shards = [s for u in units for s in records[u.id]["shards"]]
-    past, future = steps
     manifest = {
         "format": TOKENS_FORMAT,
         "format_version": TOKENS_VERSION,
@@ -195,14 +262,25 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
         "fsq": model.fsq.describe() if (opts.mode == "discrete" and model.fsq is not None) else None,
         "cameras": cams,
         "checkpoint": str(ckpt),
-        "checkpoint_sha256": sha256_file(ckpt),
+        "checkpoint_sha256": ckpt_sha256,
+        # What the tokenizer saw: a policy scored on tokens of its training scenes is not held out either.
+        "autoencoder_train_scenes": run.train_scenes,
+        "autoencoder_heldout_scenes": run.heldout_scenes,
         "source": str(data),
-        "source_manifest_sha256": manifest_hash(Path(data)),
+        "source_manifest_sha256": source_sha256,
+        "source_shards_verified": opts.verify,  # False: --no-verify; the shards may differ from that manifest
         "split": opts.split,
         "part": f"{opts.part[0]}/{opts.part[1]}",
-        "trajectory": {"frame": "ego frame of the current frame (x forward, y left), metres / radians",
-                       "rate_hz": {s: rates[s] for s in scenes}, "past_steps": past, "future_steps": future,
-                       "index": "k = step offset + past_steps; traj_xy is (steps, 2) row-major"},
+        "trajectory": {"frame": "ego frame at the row's timestamp_ns (x forward, y left, yaw counter-clockwise "
+                                "positive), metres / radians",
+                       "rule": "waypoint k at timestamp_ns + (k - past_steps) * dt_ns",
+                       "rate_hz": opts.traj_rate_hz, "dt_ns": traj.dt_ns,
+                       "past_steps": traj.past_steps, "future_steps": traj.future_steps,
+                       "interpolation": INTERPOLATION, "validity": TOLERANCE_RULE,
+                       "tolerance_ns": {s: tolerances[s] for s in scenes},
+                       "source_rate_hz": {s: rates[s] for s in scenes},
+                       "index": "k = step offset + past_steps; traj_xy is (steps, 2) row-major; invalid waypoints "
+                                "hold 0"},
         "scenes": [records[u.id]["scenes"][0] for u in units],
         "shards": shards,
         "totals": {"frames": sum(s["rows"] for s in shards), "shards": len(shards),
