@@ -56,11 +56,11 @@ class PolicyBenchConfig:
     image_hw: tuple[int, int] = (48, 72)  # rendered and autoencoder input size
     cameras: tuple[str, ...] = ("CAM_FRONT_WIDE", "CAM_FRONT_TELE", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
     grid: tuple[int, int, int] = (48, 48, 24)
-    ae_steps: int = 800
+    ae_steps: int = 600
     ae_overrides: list[str] = field(default_factory=list)
     variants: tuple[str, ...] = VARIANTS
     seeds: tuple[int, ...] = (0, 1, 2)
-    steps: int = 500
+    steps: int = 300
     batch: int = 8
     lr: float = 2e-3
     weight_decay: float = 0.01
@@ -365,13 +365,18 @@ def _policy_job(job) -> dict:
             "state": model.state_dict() if keep_state else None}
 
 
+def _pool_size(workers: int | None) -> int:
+    import os
+
+    return min(2, os.cpu_count() or 1) if workers is None else max(1, workers)
+
+
 def _run_jobs(jobs: list, workers: int | None):
     """Yield job results as they finish: in this process for one worker, else in spawned processes."""
     import multiprocessing
-    import os
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    workers = min(2, os.cpu_count() or 1) if workers is None else max(1, workers)
+    workers = _pool_size(workers)
     if workers == 1 or len(jobs) == 1:
         for j in jobs:
             yield _policy_job(j)
@@ -503,7 +508,10 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     floor = displacement_errors(tokenizer.decode(data.tokens[data.test_idx].numpy(), data.v0[data.test_idx.numpy()])[:, None],
                                 data.future[data.test_idx.numpy()], HORIZONS_S)
     t = time.perf_counter()
-    jobs = [(str(tokens_path), train_scenes, val_scenes, traj_tokens, cfg.to_dict(), name, seed, seed == cfg.seeds[0])
+    job_cfg = cfg.to_dict()
+    if cfg.threads is None and _pool_size(cfg.policy_workers) > 1:
+        job_cfg["threads"] = 1  # one thread per worker: more would oversubscribe the cores the pool already fills
+    jobs = [(str(tokens_path), train_scenes, val_scenes, traj_tokens, job_cfg, name, seed, seed == cfg.seeds[0])
             for name in cfg.variants for seed in cfg.seeds]
     outcomes = {}
     for res in _run_jobs(jobs, cfg.policy_workers):

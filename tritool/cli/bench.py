@@ -59,11 +59,11 @@ def policy_cmd(
     out_file: Optional[Path] = typer.Option(None, "--out", help="JSON result (default WORK/policy.json; .md table "
                                                                  "and .png figure beside it)."),
     quick: bool = typer.Option(False, "--quick", help="CI smoke size (a minute; numbers mean nothing)."),
-    scenes: Optional[int] = typer.Option(None, help="Planning scenes (default 60)."),
+    scenes: Optional[int] = typer.Option(None, help="Planning scenes (default 120)."),
     heldout: Optional[int] = typer.Option(None, help="Held-out scenes, the last of the set (default 20)."),
     seeds: Optional[str] = typer.Option(None, help="Policy seeds (default 0,1,2)."),
     steps: Optional[int] = typer.Option(None, help="Policy training steps (default 300)."),
-    ae_steps: Optional[int] = typer.Option(None, help="Autoencoder fit steps (default 1200)."),
+    ae_steps: Optional[int] = typer.Option(None, help="Autoencoder fit steps (default 600)."),
     variants: Optional[str] = typer.Option(None, help="Subset of past,patch-160,tri-8-8-8,tri-8-8-8-half,"
                                                       "tri-4-6-6,tri-4-6-6-half,flex-180."),
     grid: Optional[str] = typer.Option(None, help="Triplane grid Sx,Sy,Sz (default 48,48,24; 96,96,48 = the paper's)."),
