@@ -88,6 +88,19 @@ def test_budget_stops_a_run_that_slows_down(shards, tmp_path):
     assert _log(tmp_path / "r")[-1]["step"] == 11
 
 
+def test_budget_speed_skips_a_slow_start(shards, tmp_path):
+    """A slow start (loader workers importing torch beside the first steps: the demo's first 10 steps took
+    1.4-9 s, the rest 0.3 s) must not shrink the plan: speed is measured from half-way to the plan step."""
+    clock = FakeClock(lambda step: 10.0 if step == 1 else 1.0)  # step 2 ends at 10 s, then 1 s per step
+    last = fit(shards, tmp_path / "r", tiny_fit_config(40, ["train.time_budget_s=40"]), on_step=clock.on_step,
+               clock=clock)
+    plan = json.loads((tmp_path / "r" / "config.json").read_text())["time_budget"]
+    # from step 2 (10 s) to step 5 (13 s): 1 s/step; 5 + floor((40 - 13) * 0.95 / 1) = 30
+    # (timing from the first step would give 13/4 = 3.25 s/step and 5 + 7 = 12 steps)
+    assert plan["sec_per_step"] == 1.0 and plan["planned_steps"] == 30
+    assert last["step"] == 30 and "stopped_by" not in last
+
+
 def test_budget_resume_keeps_plan_and_spent_time(shards, tmp_path):
     cfg = tiny_fit_config(40, ["train.time_budget_s=20"])
     straight = FakeClock()

@@ -5,7 +5,8 @@ stratified jitter in the renderer) is seeded from (seed, step, rank), so a run r
 at step k replays steps k+1.. exactly as an uninterrupted run would (bit-for-bit on CPU).
 
 Time budget (`train.time_budget_s`, `fit --time-budget-min`): the run times its steps until the end of the
-lr warm-up (at least BUDGET_PROBE_STEPS), then fixes its step count once to what fits the rest of the budget
+lr warm-up (at least BUDGET_PROBE_STEPS; the speed over the second half of that window, so start-up does not
+count), then fixes its step count once to what fits the rest of the budget
 at that speed (BUDGET_MARGIN of it, never more than train.steps) and records it (config.json `train.steps`
 and `time_budget`). Warm-up lr does not depend on the total, so the run is then exactly `--steps <planned>`:
 same cosine ending at its floor, same determinism, same exact resume (a resume keeps the plan and the
@@ -319,7 +320,10 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
         if on_event:
             on_event("start", {"start": start, "steps": tc.steps, "resumed": resume})
         t_loop0 = clock()
-        first_done_at = None  # (step, elapsed) after this process's first step: speed is measured from there
+        # (step, elapsed) where the budget's speed measurement starts: half-way from this process's first step
+        # to the plan step, so start-up (loader workers importing torch beside the first steps) is not counted
+        speed_from = start + max(1, (budget_plan_step(tc) - start) // 2)
+        first_done_at = None
         if budget and elapsed0 >= budget["budget_s"] and step < tc.steps:
             stop_reason = "time_budget"
         batches = iter(loader)
@@ -356,7 +360,8 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
                     "rays_per_s": origins.shape[0] * origins.shape[1] * d.world / max(dt, 1e-9),
                     "steps_total": tc.steps, "train_elapsed_s": elapsed, **_device_memory(dev)}
             if budget:
-                first_done_at = first_done_at or (step, elapsed)
+                if first_done_at is None or step <= speed_from:
+                    first_done_at = (step, elapsed)
                 cfg, stop_reason = _apply_budget(cfg, budget, step, elapsed, first_done_at, d, dev, last)
                 tc = cfg.train
                 if last.get("planned_steps") is not None:
