@@ -101,8 +101,11 @@ def test_export_resumes_and_bad_inputs(synth, tmp_path):
 
 def test_export_with_two_workers_matches_one(synth, tmp_path):
     """--workers 2 runs torch in a process pool (spawned: forked after torch's OpenMP threads ran, the
-    workers hung); its shards equal the single-process ones byte for byte. A subprocess with a timeout, so a
-    hang fails instead of stalling the suite."""
+    workers hung); its shards equal the single-process ones byte for byte. The pool runs in a subprocess with a
+    timeout, so a hang fails instead of stalling the suite; the single-process export runs here (it has no pool
+    to hang). Both with 2 OpenMP threads (the suite runs with 1): the hang needs a multi-threaded pool, and the
+    bytes depend on the thread count."""
+    import os
     import subprocess
     import sys
 
@@ -112,14 +115,20 @@ def test_export_with_two_workers_matches_one(synth, tmp_path):
     shards, _ = synth
     # a cpu-small-size model: the tiny test model's load runs no OpenMP-parallel op, so fork never hung on it
     run = tmp_path / "run"
-    fit(shards, run, override_fit(get_fit_preset("cpu-small"), ["train.steps=1", 'train.cams="2"']))
-    outs = {}
-    for w in (1, 2):
-        outs[w] = tmp_path / f"tok{w}"
-        cmd = [sys.executable, "-m", "tritool", "export-tokens", str(run), "--data", str(shards), "--out",
-               str(outs[w]), "--patch", "8,8,4", "--cams", "2", "--split", "all", "--workers", str(w)]
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        assert res.returncode == 0, res.stdout + res.stderr
+    fit(shards, run, override_fit(get_fit_preset("cpu-small"), ["train.steps=1", 'train.cams="2"', "train.num_workers=0"]))
+    outs = {w: tmp_path / f"tok{w}" for w in (1, 2)}
+    args = {w: ["export-tokens", str(run), "--data", str(shards), "--out", str(outs[w]), "--patch", "8,8,4", "--cams", "2",
+                "--split", "all", "--workers", str(w), "--loader-workers", "0"] for w in (1, 2)}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        res = runner.invoke(app, args[1])
+    finally:
+        torch.set_num_threads(threads)
+    assert res.exit_code == 0, res.output
+    p = subprocess.run([sys.executable, "-m", "tritool", *args[2]], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "OMP_NUM_THREADS": "2"})
+    assert p.returncode == 0, p.stdout + p.stderr
     files = sorted(p.name for p in outs[1].glob("*.arrow"))
     assert len(files) == 2  # two scenes, so the pool really ran
     assert files == sorted(p.name for p in outs[2].glob("*.arrow"))
