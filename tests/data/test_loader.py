@@ -71,14 +71,19 @@ def test_eval_frames_at_several_sizes_are_identical_with_0_and_2_workers(shards)
 
 
 def test_an_error_inside_a_worker_is_the_same_one_line_error(shards):
+    """...and the workers stop with it (left to the cyclic garbage collector, they took 5 s each to stop)."""
+    import multiprocessing
+
     ds = FrameDataset(shards, split="train", cameras="all", image_hw=(8, 12), max_pixels=100)
+    before = set(multiprocessing.active_children())
     for workers in (0, 2):
+        loader = FrameLoader(ds, batch_sampler=StepBatchSampler(len(ds), 1, 0, 0, 2, DistInfo()), workers=workers)
         with pytest.raises(TritoolError) as e:
-            next(iter(FrameLoader(ds, batch_sampler=StepBatchSampler(len(ds), 1, 0, 0, 2, DistInfo()),
-                                  workers=workers)))
+            next(iter(loader))
         text = str(e.value)
         assert "\n" not in text and "Traceback" not in text
         assert "image is 24x16 (0 MP), over the limit of 0.0001 MP" in text and ".arrow#row" in text
+        assert set(multiprocessing.active_children()) == before  # while the loader and the error are still here
 
 
 def test_automatic_worker_count(monkeypatch):

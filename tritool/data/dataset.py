@@ -389,8 +389,20 @@ class FrameLoader:
     def __iter__(self) -> Iterator:
         for batch in self.loader:
             if isinstance(batch, _Failed):
+                self.close()  # this loader is done for: its workers stop now, not at some later garbage collection
                 raise TritoolError(batch.message, batch.where)
             yield batch
+
+    def close(self) -> None:
+        """Stop the worker processes now. Persistent workers otherwise live until the loader is freed, and a
+        loader caught in a reference cycle (a raised error's traceback makes one) is freed by the cyclic garbage
+        collector, which finalises the index queues' feeder threads before the iterator: the iterator's
+        "stop" messages never reach the workers and each one waits out torch's 5 s join timeout (measured: a
+        gc.collect() of 10 s after an error with 2 workers). torch has no public call for this."""
+        it = getattr(self.loader, "_iterator", None)
+        if it is not None and hasattr(it, "_shutdown_workers"):
+            it._shutdown_workers()
+        self.loader._iterator = None
 
 
 def frame_loader(root, refs: list, cameras, image_hw, *, extra_hw=(), motion_compensation: bool = True,
