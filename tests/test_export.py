@@ -115,10 +115,11 @@ def test_export_with_two_workers_matches_one(synth, tmp_path):
     shards, _ = synth
     # a cpu-small-size model: the tiny test model's load runs no OpenMP-parallel op, so fork never hung on it
     run = tmp_path / "run"
-    fit(shards, run, override_fit(get_fit_preset("cpu-small"), ["train.steps=1", 'train.cams="2"', "train.num_workers=0"]))
+    fit(shards, run, override_fit(get_fit_preset("cpu-small"), ["train.steps=1", 'train.cams="2"',
+                                                               "train.num_workers=0"]))
     outs = {w: tmp_path / f"tok{w}" for w in (1, 2)}
-    args = {w: ["export-tokens", str(run), "--data", str(shards), "--out", str(outs[w]), "--patch", "8,8,4", "--cams", "2",
-                "--split", "all", "--workers", str(w), "--loader-workers", "0"] for w in (1, 2)}
+    args = {w: ["export-tokens", str(run), "--data", str(shards), "--out", str(outs[w]), "--patch", "8,8,4",
+                "--cams", "2", "--split", "all", "--workers", str(w), "--loader-workers", "0"] for w in (1, 2)}
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
