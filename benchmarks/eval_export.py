@@ -1,6 +1,7 @@
 """Eval render time per frame and export frames/s, each against a baseline measured in the same process.
 
-    python benchmarks/eval_export.py [--preset cpu-small] [--hw 320 512] [--cams 7] [--out r.json] [--quick]
+    python benchmarks/eval_export.py [--preset cpu-small] [--hw 320 512] [--cams 7] [--threads 2] [--out r.json]
+                                     [--quick]
 
 - eval: rendering every camera of one frame at H x W (chunked, no grad) vs the tokenizer forward (encode)
   of the same frame: how much of eval-recon is rendering.
@@ -34,9 +35,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--cams", type=int, default=7)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="CI size: 64x96, 1 repeat, 2 export frames")
+    ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (recorded: machine.torch_threads)")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(a.threads)
     H, W = (64, 96) if a.quick else a.hw
     reps = 1 if a.quick else a.repeats
     cfg = get_preset(a.preset)

@@ -30,7 +30,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 # --quick is a smoke test (the suite runs it): one intra-op thread where a benchmark takes --threads, since at
 # CI sizes a second thread only adds a barrier per op, and on a busy machine each barrier waits for a time slice
-# (measured under load 3 on 2 cores: lifting 8.5 s with 1 thread, 16.7 s with 2). The full run keeps 2.
+# (measured under load 3 on 2 cores, 1 thread vs 2: lifting 8.5 s vs 16.7 s, eval_export 7-10 s vs 19 s).
+# The full run keeps its 2.
 QUICK_THREADS = ["--threads", "1"]
 BENCHES = {
     "ingest": (["ingest.py"], ["--quick"]),
@@ -38,7 +39,7 @@ BENCHES = {
     "lifting": (["lifting.py"], ["--quick", *QUICK_THREADS]),
     "render": (["render.py"], ["--quick", *QUICK_THREADS]),
     "train_step": (["train_step.py"], ["--quick", *QUICK_THREADS]),
-    "eval_export": (["eval_export.py"], ["--quick"]),
+    "eval_export": (["eval_export.py"], ["--quick", *QUICK_THREADS]),
     "prefill": (["prefill.py"], ["--quick"]),
     "shard_verify": (["shard_verify.py"], ["--quick"]),
     "dataloader": (["dataloader.py"], ["--quick"]),
