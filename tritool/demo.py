@@ -3,8 +3,8 @@
 Runs the same `tritool` commands a user would type (printed before each runs), and skips steps whose
 outputs already exist, so a killed demo resumes where it stopped.
 
-fit runs under a wall-clock budget (DEMO_FIT_BUDGET_MIN): on this project's machine 2,400 cpu-small steps
-take ~9 minutes (0.22 s/step) and the budget does not bind; on a machine 2-3x slower (0.5-0.7 s/step) the
+fit runs under a wall-clock budget (DEMO_FIT_BUDGET_MIN): on this project's machine ~1,900 cpu-small steps
+fit (0.30 s/step, measured 2026-12-16) and the demo takes ~11.5 minutes; on a machine 2-3x slower (0.5-0.7 s/step) the
 budget fixes the step count after the warm-up (~800-1,100 steps by the budget's arithmetic, an estimate) so
 that the whole demo stays under 15 minutes (ingest, eval-recon and export: 2-3 minutes there, also estimated).
 """
