@@ -36,7 +36,7 @@ import numpy as np
 from tritool.errors import TritoolError
 from tritool.geometry.se3 import make_T
 
-from .scene import (BASE_TIMESTAMP_NS, FRAME_PERIOD_NS, Box, Road, SceneSpec, _car_box, _jitter, _Rz,
+from .scene import (BASE_TIMESTAMP_NS, FRAME_PERIOD_NS, Box, EgoPoseInTime, Road, SceneSpec, _car_box, _jitter, _Rz,
                     populate_street, random_look)
 
 PLANNING_SCENARIOS: tuple[str, ...] = ("cruise", "curve_left", "curve_right", "lead_brake", "obstacle")
@@ -87,7 +87,7 @@ def smoothstep5(x: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class ProfileTrajectory:
+class ProfileTrajectory(EgoPoseInTime):
     """The ego along tabulated s(t), l(t) on `road` (same interface as scene.Trajectory)."""
 
     road: Road
@@ -125,15 +125,6 @@ class ProfileTrajectory:
         kappa = float(self.road.curvature(s))
         yaw = float(h) + float(np.arctan2(l_dot, s_dot * (1.0 - kappa * l)))
         return make_T(_Rz(yaw), [float(x), float(y), 0.0])
-
-    def T_world_ego(self, t: float) -> np.ndarray:
-        return self.T_world_road @ self.T_road_ego(t)
-
-    def time_s(self, timestamp_ns: int) -> float:
-        return (int(timestamp_ns) - self.base_timestamp_ns) / 1e9
-
-    def T_world_ego_at_ns(self, timestamp_ns: int) -> np.ndarray:
-        return self.T_world_ego(self.time_s(timestamp_ns))
 
 
 @dataclass(frozen=True, eq=False)

@@ -134,8 +134,23 @@ def _arc_coords(k: float, x: np.ndarray, y: np.ndarray):
 
 
 # ----------------------------------------------------------------------------------------- trajectory
+class EgoPoseInTime:
+    """World poses of an ego motion from its road-frame pose: subclasses give `T_road_ego(t)` (4, 4),
+    `T_world_road` (4, 4) and `base_timestamp_ns`."""
+
+    def T_world_ego(self, t: float) -> np.ndarray:
+        """Ego pose (4, 4, world <- ego) at t seconds after `base_timestamp_ns`."""
+        return self.T_world_road @ self.T_road_ego(t)
+
+    def time_s(self, timestamp_ns: int) -> float:
+        return (int(timestamp_ns) - self.base_timestamp_ns) / 1e9
+
+    def T_world_ego_at_ns(self, timestamp_ns: int) -> np.ndarray:
+        return self.T_world_ego(self.time_s(timestamp_ns))
+
+
 @dataclass(frozen=True, eq=False)
-class Trajectory:
+class Trajectory(EgoPoseInTime):
     """The ego's analytic motion along the road (see the module docstring)."""
 
     road: Road
@@ -151,16 +166,6 @@ class Trajectory:
     def T_road_ego(self, t: float) -> np.ndarray:
         x, y, h = self.road.point(self.s_at(t), self.lateral)
         return make_T(_Rz(float(h)), [float(x), float(y), 0.0])
-
-    def T_world_ego(self, t: float) -> np.ndarray:
-        """Ego pose (4, 4, world <- ego) at t seconds after `base_timestamp_ns`."""
-        return self.T_world_road @ self.T_road_ego(t)
-
-    def time_s(self, timestamp_ns: int) -> float:
-        return (int(timestamp_ns) - self.base_timestamp_ns) / 1e9
-
-    def T_world_ego_at_ns(self, timestamp_ns: int) -> np.ndarray:
-        return self.T_world_ego(self.time_s(timestamp_ns))
 
 
 # -------------------------------------------------------------------------------------------- objects
