@@ -27,7 +27,8 @@ import sys
 import time
 from pathlib import Path
 
-from tritool.bench.harness import run_case_subprocess
+from tritool.bench.harness import matmul_s as harness_matmul_s
+from tritool.bench.harness import peak_rss_mb, run_case_subprocess
 from tritool.model.presets import parse_value
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,7 +62,6 @@ def make_rays(n_rays: int, seed: int = 0):
 
 
 def run_case(case: dict) -> dict:
-    import resource
 
     import torch
 
@@ -73,19 +73,7 @@ def run_case(case: dict) -> dict:
     from tritool.model.render import RenderConfig, Renderer
     from tritool.model.triplane import Triplane
 
-    def rss_mb() -> float:
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-    a = torch.randn(1024, 1024, device=dev)
-    for _ in range(2):
-        a @ a
-    sync()
-    t = time.perf_counter()
-    for _ in range(10):
-        a @ a
-    sync()
-    matmul_s = (time.perf_counter() - t) / 10
-    del a
+    matmul_s = harness_matmul_s(dev)
 
     spec = CASES[case["size"]]
     grid = GridSpec.paper() if spec["grid"] == "paper" else GridSpec.scaled(*spec["grid"])
@@ -101,7 +89,7 @@ def run_case(case: dict) -> dict:
     origins, dirs = (x.to(dev) for x in make_rays(spec["rays"]))
     target_rgb = torch.rand(1, spec["rays"], 3, device=dev)
     target_depth = torch.rand(1, spec["rays"], device=dev) * 50
-    rss_build = rss_mb()
+    rss_build = peak_rss_mb()
     if cuda:
         torch.cuda.reset_peak_memory_stats()
 
@@ -136,7 +124,7 @@ def run_case(case: dict) -> dict:
         forward_s=statistics.median(fwd), backward_s=statistics.median(bwd), step_s=step, step_all_s=tot,
         cpu_s=statistics.median(cpu), rays_per_s=spec["rays"] / step,
         matmul_1024_s=matmul_s, ratio_to_matmul=step / matmul_s,
-        rss_after_build_mb=rss_build, peak_rss_mb=rss_mb(),
+        rss_after_build_mb=rss_build, peak_rss_mb=peak_rss_mb(),
         plane_grad_finite=all(bool(torch.isfinite(p.grad).all()) for p in leaves),
     )
     if cuda:

@@ -48,7 +48,8 @@ import threading
 import time
 from pathlib import Path
 
-from tritool.bench.harness import run_case_subprocess
+from tritool.bench.harness import matmul_s as harness_matmul_s
+from tritool.bench.harness import peak_rss_mb, run_case_subprocess
 
 ROOT = Path(__file__).resolve().parents[1]
 ANCHOR = {"public_reimplementation_half_grid": {"grid": [48, 48, 24], "step_s": 41.6, "peak_gb": 13.2,
@@ -128,7 +129,6 @@ def split_backward(t0: float, marks: dict[str, list[float]], t_end: float) -> di
 
 def run_case(case: dict) -> dict:
     """One case in this process: build fit's model and loss, run warm-up + timed steps part by part."""
-    import resource
 
     import torch
 
@@ -145,19 +145,7 @@ def run_case(case: dict) -> dict:
     from tritool.model.losses import ReconstructionLoss
     from tritool.model.presets import parameter_counts
 
-    def peak_rss_mb() -> float:
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-    a = torch.randn(1024, 1024, device=dev)
-    for _ in range(2):
-        a @ a
-    sync()
-    t = time.perf_counter()
-    for _ in range(10):
-        a @ a
-    sync()
-    matmul_s = (time.perf_counter() - t) / 10
-    del a
+    matmul_s = harness_matmul_s(dev)
 
     cfg = override_fit(get_fit_preset("paper"), case["overrides"])
     cfg.train.cams = str(case["cams"])

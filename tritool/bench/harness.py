@@ -31,6 +31,24 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def matmul_s(device="cpu", repeats: int = 10, warmup: int = 2) -> float:
+    """Seconds per 1024x1024 @ 1024x1024 float32 matmul on `device`, the machine's speed right then: the baseline
+    the model benchmarks divide by, so their ratios hold on a busier or faster machine."""
+    import torch
+
+    dev = torch.device(device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    a = torch.randn(1024, 1024, device=dev)
+    for _ in range(warmup):
+        a @ a
+    sync()
+    t = time.perf_counter()
+    for _ in range(repeats):
+        a @ a
+    sync()
+    return (time.perf_counter() - t) / repeats
+
+
 def machine() -> dict:
     import os
 
