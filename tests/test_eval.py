@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tests.data.fixtures import FakeSource
-from tests.engine_fixtures import train_tiny
+from tests.engine_fixtures import tiny_run_on_three_scenes
 from tritool.cli.app import app
 from tritool.data.ingest import IngestOptions, ingest
 from tritool.engine.evaluate import equal_budget_baseline
@@ -19,9 +19,7 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    shards = tmp_path_factory.mktemp("shards")
-    ingest(FakeSource(scenes=("a", "b", "c"), n=2), shards, IngestOptions(val_scenes=["c"], command="t"))
-    run = train_tiny(shards, tmp_path_factory.mktemp("run") / "r", steps=3)
+    run, shards = tiny_run_on_three_scenes(tmp_path_factory)
     return shards, run
 
 

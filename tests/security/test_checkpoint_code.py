@@ -8,10 +8,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from tests.data.fixtures import FakeSource
-from tests.engine_fixtures import train_tiny
+from tests.engine_fixtures import tiny_run_on_three_scenes
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
 
 runner = CliRunner()
 
@@ -28,10 +26,7 @@ class Payload:
 
 @pytest.fixture(scope="module")
 def run_and_shards(tmp_path_factory):
-    shards = tmp_path_factory.mktemp("shards")
-    ingest(FakeSource(scenes=("a", "b", "c"), n=2), shards, IngestOptions(val_scenes=["c"], command="t"))
-    run = train_tiny(shards, tmp_path_factory.mktemp("run") / "r", steps=3)
-    return run, shards
+    return tiny_run_on_three_scenes(tmp_path_factory)
 
 
 def poison(src, dst, marker):

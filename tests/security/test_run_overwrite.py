@@ -4,20 +4,15 @@ all the work (issue 15.8, eval-recon's --out / --report)."""
 import pytest
 from typer.testing import CliRunner
 
-from tests.data.fixtures import FakeSource
-from tests.engine_fixtures import TINY, train_tiny
+from tests.engine_fixtures import TINY, tiny_run_on_three_scenes
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
 
 runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
 def run_and_shards(tmp_path_factory):
-    shards = tmp_path_factory.mktemp("shards")
-    ingest(FakeSource(scenes=("a", "b", "c"), n=2), shards, IngestOptions(val_scenes=["c"], command="t"))
-    run = train_tiny(shards, tmp_path_factory.mktemp("run") / "r", steps=3)
-    return run, shards
+    return tiny_run_on_three_scenes(tmp_path_factory)
 
 
 def _fit(shards, out, *extra):
