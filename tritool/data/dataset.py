@@ -18,7 +18,6 @@ is asked for. Nothing here knows which dataset the shards came from.
 from __future__ import annotations
 
 import functools
-import os
 from typing import Iterator, Sequence
 
 import cv2
@@ -304,9 +303,9 @@ class FrameDataset(torch.utils.data.Dataset):
 def auto_workers() -> int:
     """DataLoader workers when none are asked for: one core per process stays with the training step,
     up to 4 decode (0 on a one-core machine); under torchrun the machine's cores are split between ranks."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    per_rank = cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
-    return max(0, min(4, per_rank - 1))
+    from tritool.engine.threads import cores_per_process
+
+    return max(0, min(4, cores_per_process() - 1))
 
 
 class _Failed:
