@@ -43,7 +43,18 @@ def test_resume_is_bit_exact(shards, tmp_path):
         fit(shards, tmp_path / "split", cfg5, on_step=stop_at_5)
     assert sorted(p.name for p in (tmp_path / "split" / "checkpoints").iterdir()) == ["step-0000005.pt"]
     assert not (tmp_path / "split" / "model.pt").exists()
-    fit(shards, tmp_path / "split", cfg5, resume=True)
+    # the run recorded its intra-op thread count (1: OMP_NUM_THREADS, tests/conftest.py); the resume sets it
+    # again although this process now has 2 and the config passed in asks for 2 (results depend on the count)
+    threads_seen = []
+    torch.set_num_threads(2)
+    try:
+        fit(shards, tmp_path / "split", tiny(10, ["train.threads=2"]), resume=True,
+            on_step=lambda m: threads_seen.append(torch.get_num_threads()))
+        assert threads_seen == [1] * 5 and torch.get_num_threads() == 2  # and gives the process its count back
+    finally:
+        torch.set_num_threads(1)
+    saved = json.loads((tmp_path / "split" / "config.json").read_text())
+    assert saved["train"]["threads"] == 1 and saved["thread_choice"]["chosen_by"] == "OMP_NUM_THREADS"
     a, b = _params(tmp_path / "straight" / "model.pt"), _params(tmp_path / "split" / "model.pt")
     assert a.keys() == b.keys()
     for k in a:
@@ -132,7 +143,8 @@ def test_resume_shows_the_saved_runs_totals(shards, tmp_path):
                             f"({tmp_path / 'r' / 'checkpoints' / 'step-0000004.pt'}); rerun with --resume to continue")
     events = []
     fit(shards, tmp_path / "r2", tiny(3), on_event=lambda k, i: events.append((k, i)))
-    assert events == [("start", {"start": 0, "steps": 3, "resumed": False})]
+    assert events == [("start", {"start": 0, "steps": 3, "resumed": False, "threads": 1,
+                                 "threads_chosen": "1 intra-op thread (OMP_NUM_THREADS)"})]  # tests/conftest.py
     # the CLI's preset says 2400 steps; the saved run has 10, 4 of them done
     res = _cli_fit(shards, tmp_path / "r", "--resume")
     assert res.exit_code == 0, res.output
@@ -185,3 +197,40 @@ def test_interrupt_before_the_first_resumed_step(shards, tmp_path, monkeypatch):
     assert ("interrupted before step 3 of 6: nothing new saved (the checkpoint at step 2 is kept); "
             "rerun with --resume to continue") in " ".join(res.output.split()), res.output
     assert snapshot() == before
+
+
+def test_steps_below_one_are_refused_before_anything_is_written(shards, tmp_path):
+    """Issue 22.6: `fit --steps -5` (or 0) said "already finished" with exit 0 and wrote an untrained model.pt."""
+    for bad in ("-5", "0"):
+        res = _cli_fit(shards, tmp_path / "r", "--steps", bad)
+        assert res.exit_code == 2 and res.output.strip() == f"error: --steps must be at least 1, got {bad}", res.output
+    res = _cli_fit(shards, tmp_path / "r", "--set", "train.steps=0")
+    assert res.exit_code == 2
+    assert res.output.strip() == "error: train.steps must be a whole number of steps, at least 1; got 0"
+    res = _cli_fit(shards, tmp_path / "r", "--threads", "0")
+    assert res.exit_code == 2 and res.output.strip() == "error: --threads must be a whole number from 1 to 1024, got 0"
+    assert not (tmp_path / "r").exists()
+
+
+def test_resume_from_an_older_checkpoint_logs_each_step_once(shards, tmp_path):
+    """Issue 22.15: a process killed after step 8 whose newest checkpoint is step 5 (SIGKILL: no checkpoint at
+    the kill) had logged steps 6-8, and the resume logged them again. The resumed log holds each step once."""
+    fit(shards, tmp_path / "straight", tiny(10))
+
+    def stop_at_8(m):
+        if m["step"] == 8:
+            raise KeyboardInterrupt
+
+    run = tmp_path / "r"
+    with pytest.raises(KeyboardInterrupt):
+        fit(shards, run, tiny(10), on_step=stop_at_8)
+    (run / "checkpoints" / "step-0000008.pt").unlink()  # the newest left is step 5
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"step": 9, "loss": 0.1')  # and a line torn by the kill
+    fit(shards, run, tiny(10), resume=True)
+    text = (run / "metrics.jsonl").read_text()
+    log = [json.loads(line) for line in text.splitlines()]
+    assert [m["step"] for m in log] == list(range(1, 11)) and text.endswith("\n")
+    straight = [json.loads(line) for line in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["loss"] for m in log] == [m["loss"] for m in straight]
+    assert not [p.name for p in run.iterdir() if p.name.startswith(".tritool-tmp-")]

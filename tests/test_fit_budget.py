@@ -1,5 +1,5 @@
-"""fit's wall-clock budget (issue 16.6) and its data-wait log: a fake clock makes step times exact, so the
-plan, the stop and the resume are checked step for step."""
+"""fit's wall-clock budget (issue 16.6, re-planning: issue 22) and its data-wait log: a fake clock makes step
+times exact, so the plans, the stop and the resume are checked step for step."""
 
 import json
 
@@ -10,6 +10,8 @@ from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import tiny_fit_config
 from tritool.data.dataset import FrameDataset
 from tritool.data.ingest import IngestOptions, ingest
+from tritool.engine import budget as budget_mod
+from tritool.engine.budget import Plan, TimeBudget
 from tritool.engine.train import budget_plan_step, fit, lr_at, planned_steps
 
 
@@ -61,8 +63,9 @@ def test_budget_fixes_the_step_count_and_equals_a_plain_run(shards, tmp_path):
     assert last["step"] == 20 and last["steps_total"] == 20 and "stopped_by" not in last
     saved = json.loads((tmp_path / "budget" / "config.json").read_text())
     assert saved["train"]["steps"] == 20 and saved["train"]["time_budget_s"] == 20
-    assert saved["time_budget"] == {"budget_s": 20.0, "requested_steps": 40, "planned_steps": 20,
-                                    "planned_at_step": 5, "sec_per_step": 1.0}
+    # a steady machine: one plan, no re-plan
+    assert saved["time_budget"] == {"budget_s": 20.0, "requested_steps": 40,
+                                    "plans": [{"at_step": 5, "steps": 20, "sec_per_step": 1.0}]}
     log = _log(tmp_path / "budget")
     assert [m["step"] for m in log] == list(range(1, 21))
     assert [m["steps_total"] for m in log] == [40] * 4 + [20] * 16 and log[4]["planned_steps"] == 20
@@ -76,16 +79,66 @@ def test_budget_fixes_the_step_count_and_equals_a_plain_run(shards, tmp_path):
     assert [m["loss"] for m in log] == [m["loss"] for m in _log(tmp_path / "plain")]
 
 
-def test_budget_stops_a_run_that_slows_down(shards, tmp_path):
+def _plans(run):
+    return [(p["at_step"], p["steps"], p["sec_per_step"])
+            for p in json.loads((run / "config.json").read_text())["time_budget"]["plans"]]
+
+
+def test_budget_replans_a_run_that_slows_down_and_finishes_its_schedule(shards, tmp_path):
+    """Issue 22: a plan fixed at the warm-up speed was stopped by the budget mid-cosine when the machine slowed.
+    Now the remaining steps are re-planned from the recent speed and the cosine follows to its floor."""
     clock = FakeClock(lambda step: 1.0 if step <= 5 else 3.0)  # planned at 1 s/step, then 3 s/step
     last = fit(shards, tmp_path / "r", tiny_fit_config(40, ["train.time_budget_s=20"]), on_step=clock.on_step,
                clock=clock)
-    # elapsed at step k: min(k-1, 5) + 3*(k-6) for k > 6 -> 20 s at step 11
-    assert last["step"] == 11 and last["stopped_by"] == "time_budget" and last["steps_total"] == 20
+    # step k ends at e(k) = min(k-1, 5) + 3 * max(0, k-6) s; the speed is the mean of the step durations from
+    # step 3 on (steps 1-2: start-up). At 7: 7/5 = 1.4 s/step, 8 + 13 * 1.4 > 20 -> 7 + floor(12 * .95 / 1.4) = 15;
+    # at 8: 10/6, 11 + 7 * 10/6 > 20 -> 8 + floor(9 * .95 * .6) = 13; at 9: 13/7 -> 9 + floor(6 * .95 * 7/13) = 12;
+    # at 10: 2.0 -> 10 + floor(3 * .95 / 2) = 11; at 11 (e = 20 s) the plan is done.
+    assert _plans(tmp_path / "r") == [(5, 20, 1.0), (7, 15, 1.4), (8, 13, pytest.approx(10 / 6)),
+                                      (9, 12, pytest.approx(13 / 7)), (10, 11, 2.0)]
+    assert last["step"] == last["steps_total"] == 11 and "stopped_by" not in last
+    assert last["train_elapsed_s"] == 20.0  # inside the budget
     final = torch.load(tmp_path / "r" / "model.pt", map_location="cpu", weights_only=True)
-    assert final["step"] == 11 and final["config"]["stopped_by"] == "time_budget"
-    assert final["config"]["stopped_at_step"] == 11
-    assert _log(tmp_path / "r")[-1]["step"] == 11
+    assert final["step"] == 11 and "stopped_by" not in final["config"]
+    # the schedule is the recorded plans' (lr continuous at each re-plan, at its end at the last plan's total)
+    budget = TimeBudget.from_record(final["config"]["time_budget"], 5, 11)
+    tc = tiny_fit_config(40).train
+    log = _log(tmp_path / "r")
+    assert [m["lr"] for m in log] == [lr_at(i, tc, budget) for i in range(11)]
+    assert budget.progress(11, tc.warmup_steps) == 1.0 and [m["steps_total"] for m in log][5:] == [20, 15, 13, 12, 11, 11]
+
+
+def test_progress_follows_each_plan_to_its_floor():
+    b = TimeBudget(20, 40, 5, plans=[Plan(5, 20, 1.0)])
+    p5 = 3 / 38  # warm-up 2: the requested 40 steps' cosine until the first plan
+    assert b.progress(4, 2) == pytest.approx(2 / 38) and b.progress(5, 2) == pytest.approx(p5)
+    assert b.progress(10, 2) == pytest.approx(p5 + (1 - p5) * 5 / 15) and b.progress(20, 2) == 1.0
+    p10 = b.progress(10, 2)
+    b.accept(Plan(10, 15, 2.0))
+    assert b.progress(10, 2) == p10  # continuous at the re-plan
+    assert b.progress(12, 2) == pytest.approx(p10 + (1 - p10) * 2 / 5) and b.progress(15, 2) == 1.0
+    assert b.progress(9, 2) == pytest.approx(p5 + (1 - p5) * 4 / 15)  # earlier steps keep their lr
+
+
+def test_replan_up_when_the_machine_gets_faster():
+    b = TimeBudget(100, 1000, 5)
+    b.start_process(0, 0.0)
+    e, got = 0.0, []
+    for k in range(1, 11):  # 2 s per step for steps 1-5, then 1 s
+        e += 0.0 if k == 1 else (2.0 if k <= 6 else 1.0)
+        plan = b.propose(k, e)
+        if plan:
+            b.accept(plan)
+            got.append((plan.at_step, plan.steps, plan.sec_per_step))
+    # at 5 (e 8): speed of steps 3-5 = 2 -> 5 + floor(92 * .95 / 2) = 48. At 6 (e 10): 8/4 = 2, finish 10 + 42 * 2
+    # = 94: no. At 7 (e 11): 9/5 = 1.8, finish 11 + 41 * 1.8 = 84.8 leaves 15.2 s > 10% of 100 ->
+    # 7 + floor(89 * .95 / 1.8) = 53; at 8 (e 12): 10/6, 12 + 45 * 10/6 = 87 -> 8 + floor(88 * .95 * .6) = 58;
+    # at 9 (e 13): 11/7, 13 + 49 * 11/7 = 90.0 leaves exactly 10: no; at 10 (e 14): 12/8, 14 + 48 * 1.5 = 86 ->
+    # 10 + floor(86 * .95 / 1.5) = 64.
+    assert got == [(5, 48, 2.0), (7, 53, 1.8), (8, 58, pytest.approx(10 / 6)), (10, 64, 1.5)]
+    b = TimeBudget(100, 60, 5, plans=[Plan(5, 60, 1.0)], window=[0.5] * 10)  # a resumed run, 2x faster now
+    b.start_process(5, 5.0)
+    assert b.propose(6, 5.5) is None  # the requested 60 steps are planned already: never more
 
 
 def test_budget_speed_skips_a_slow_start(shards, tmp_path):
@@ -97,7 +150,7 @@ def test_budget_speed_skips_a_slow_start(shards, tmp_path):
     plan = json.loads((tmp_path / "r" / "config.json").read_text())["time_budget"]
     # from step 2 (10 s) to step 5 (13 s): 1 s/step; 5 + floor((40 - 13) * 0.95 / 1) = 30
     # (timing from the first step would give 13/4 = 3.25 s/step and 5 + 7 = 12 steps)
-    assert plan["sec_per_step"] == 1.0 and plan["planned_steps"] == 30
+    assert plan["plans"] == [{"at_step": 5, "steps": 30, "sec_per_step": 1.0}]
     assert last["step"] == 30 and "stopped_by" not in last
 
 
@@ -115,7 +168,9 @@ def test_budget_resume_keeps_plan_and_spent_time(shards, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         fit(shards, tmp_path / "split", cfg, on_step=stop_at_8, clock=first)
     ck = torch.load(tmp_path / "split" / "checkpoints" / "step-0000008.pt", map_location="cpu", weights_only=True)
-    assert ck["train_elapsed_s"] == 8.0 and ck["config"]["time_budget"]["planned_steps"] == 20
+    assert ck["train_elapsed_s"] == 8.0 and ck["config"]["time_budget"]["plans"] == [
+        {"at_step": 5, "steps": 20, "sec_per_step": 1.0}]
+    assert ck["budget_window_s"] == [1.0] * 6  # steps 3-8, kept for the resumed run's decisions
     again = FakeClock()
     last = fit(shards, tmp_path / "split", cfg, resume=True, on_step=again.on_step, clock=again)
     assert last["step"] == 20 and last["train_elapsed_s"] == 8.0 + 11
@@ -136,3 +191,62 @@ def test_data_wait_is_logged_per_step(shards, tmp_path, monkeypatch):
     log = _log(tmp_path / "r")
     assert [m["data_wait_s"] for m in log] == [0.5, 0.5, 0.5]
     assert [m["step_time_s"] for m in log] == [0.5, 0.5, 0.5]  # the fake clock moves only in the loader here
+
+
+def test_budget_resume_decides_as_the_uninterrupted_run(shards, tmp_path, monkeypatch):
+    """Re-plans after the resume point: the checkpoint keeps the speed window, so with the same step times the
+    resumed run makes the same plans and ends bit-for-bit where the uninterrupted one does."""
+    monkeypatch.setattr(budget_mod, "SPEED_WINDOW", 4)  # full of 1 s steps before the slow-down in both runs
+    cfg = tiny_fit_config(60, ["train.time_budget_s=30"])
+    tick = lambda step: 1.0 if step <= 14 else 3.0  # noqa: E731
+    straight = FakeClock(tick)
+    fit(shards, tmp_path / "straight", cfg, on_step=straight.on_step, clock=straight)
+    first = FakeClock(tick)
+
+    def stop_at_8(m):
+        first.on_step(m)
+        if m["step"] == 8:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(shards, tmp_path / "split", cfg, on_step=stop_at_8, clock=first)
+    again = FakeClock(tick)
+    fit(shards, tmp_path / "split", cfg, resume=True, on_step=again.on_step, clock=again)
+    plans = _plans(tmp_path / "straight")
+    assert plans[0] == (5, 29, 1.0) and len(plans) > 2 and plans[1][0] > 14  # re-planned after the slow-down
+    assert _plans(tmp_path / "split") == plans
+    a, b = _params(tmp_path / "straight" / "model.pt"), _params(tmp_path / "split" / "model.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert [m["step"] for m in _log(tmp_path / "split")] == list(range(1, plans[-1][1] + 1))
+
+
+def test_budget_resume_from_an_older_checkpoint_replays_the_recorded_plans(shards, tmp_path):
+    """The interrupted process re-planned after the newest checkpoint it left: the resumed run replays those
+    plans (config.json) instead of measuring its own, so the replayed steps are the ones that process logged."""
+    run = tmp_path / "r"
+    cfg = tiny_fit_config(40, ["train.time_budget_s=20"])
+    clock = FakeClock(lambda step: 1.0 if step <= 5 else 3.0)  # the re-plans of the slow-down test
+
+    def killed_after_9(m):
+        clock.on_step(m)
+        if m["step"] == 9:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(shards, run, cfg, on_step=killed_after_9, clock=clock)
+    (run / "checkpoints" / "step-0000009.pt").unlink()  # as if SIGKILLed: the newest left is step 5
+    logged = _log(run)
+    assert [m["step"] for m in logged] == list(range(1, 10))
+    events = []
+    quiet = FakeClock()  # the resumed process runs at 1 s/step
+    last = fit(shards, run, cfg, resume=True, on_step=quiet.on_step, clock=quiet,
+               on_event=lambda k, i: events.append(i) if k == "plan" else None)
+    # the plans at 7, 8, 9 are replayed; at 10 the run measures again (1 s/step, 8 s spent at step 10:
+    # 12 planned steps would leave 10 s unused -> 10 + floor(12 * .95) = 21)
+    assert _plans(run) == [(5, 20, 1.0), (7, 15, 1.4), (8, 13, pytest.approx(10 / 6)), (9, 12, pytest.approx(13 / 7)),
+                           (10, 21, 1.0)]
+    assert [(e["at_step"], e["replayed"]) for e in events] == [(7, True), (8, True), (9, True), (10, False)]
+    log = _log(run)
+    assert [m["step"] for m in log] == list(range(1, 22)) and last["step"] == 21  # each step once
+    for before, now in zip(logged, log[:9]):
+        assert (now["loss"], now["lr"], now["steps_total"]) == (before["loss"], before["lr"], before["steps_total"])

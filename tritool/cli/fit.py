@@ -1,4 +1,4 @@
-"""`tritool fit --data SHARDS --out RUN [--preset cpu-small|paper] [--cams ...] [--steps N] [--resume]`."""
+"""`tritool fit --data SHARDS --out RUN [--preset cpu-small|paper] [--cams ...] [--steps N] [--threads N] [--resume]`."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ def fit_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="Run directory (config, checkpoints, metrics, model.pt)."),
     preset: str = typer.Option("cpu-small", help="cpu-small (laptop CPU) | paper (GPU)."),
     cams: Optional[str] = typer.Option(None, help="4 | 7 | all | NAME,NAME (a number = first N in rig order)."),
-    steps: Optional[int] = typer.Option(None, help="Training steps (overrides the preset)."),
+    steps: Optional[int] = typer.Option(None, help="Training steps (overrides the preset; at least 1)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the newest checkpoint in --out."),
     fsq_levels: Optional[str] = typer.Option(None, help="FSQ levels for discrete tokens, e.g. 8,5,5,5."),
     val_scenes: Optional[str] = typer.Option(None, help="Scenes to hold out besides the manifest's val split "
@@ -27,8 +27,12 @@ def fit_cmd(
     no_verify: bool = typer.Option(False, "--no-verify", help="Skip checking each shard against the sha256 its "
                                    "manifest records (done once per shard before its first read)."),
     time_budget_min: Optional[float] = typer.Option(None, "--time-budget-min",
-                                                    help="Wall-clock budget of training: after the warm-up the step "
-                                                         "count is fixed to what fits (at most --steps)."),
+                                                    help="Wall-clock budget of training: the step count is planned "
+                                                         "after the warm-up and re-planned as the speed changes, so "
+                                                         "the schedule ends inside the budget (at most --steps)."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Intra-op CPU threads (default: OMP_NUM_THREADS "
+                                          "when set, else one per core idle at the start). Recorded; --resume "
+                                          "uses the run's."),
     workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader processes decoding images "
                                           "(default: min(4, cores - 1) per GPU/process)."),
     max_image_pixels: Optional[int] = typer.Option(None, "--max-image-pixels",
@@ -40,14 +44,20 @@ def fit_cmd(
 
     from tritool.engine.config import get_fit_preset, override_fit
     from tritool.data.shards import verifying_shards
-    from tritool.engine.train import FitInterrupted, fit
+    from tritool.engine.train import FitInterrupted, check_new_run, fit
     from tritool.errors import TritoolError
 
     with user_errors(), verifying_shards(not no_verify):
         cfg = get_fit_preset(preset)
         overrides = list(set_)
         if steps is not None:
+            if steps < 1:
+                raise TritoolError(f"--steps must be at least 1, got {steps}")
             overrides.append(f"train.steps={steps}")
+        if threads is not None:
+            from tritool.engine.threads import check_threads
+
+            overrides.append(f"train.threads={check_threads(threads)}")
         if cams is not None:
             overrides.append(f"train.cams={json.dumps(cams)}")
         if fsq_levels:
@@ -67,6 +77,8 @@ def fit_cmd(
         if resume and overrides:
             console.print("[yellow]--resume continues the saved configuration; options other than --out are ignored[/]")
         cfg = override_fit(cfg, overrides)
+        if not resume:
+            check_new_run(cfg)  # before the progress bar: a bad value is one line
         from tritool.cli.common import progress
 
         with progress() as bar:
@@ -75,11 +87,17 @@ def fit_cmd(
             def event(kind: str, info: dict):
                 if kind == "start":  # the run's own totals (a resumed run's saved ones), timing from here
                     bar.reset(task, total=info["steps"], completed=info["start"], info="")
+                    console.print(shown(info["threads_chosen"]), soft_wrap=True)
                 elif kind == "plan":
-                    bar.update(task, total=info["planned_steps"])
-                    console.print(f"time budget {info['budget_s'] / 60:.1f} min: {info['planned_steps']} of "
-                                  f"{info['requested_steps']} steps fit ({info['sec_per_step']:.3f} s/step over the "
-                                  f"first {info['planned_at_step']})")
+                    bar.update(task, total=info["steps"])
+                    if info["first"]:
+                        console.print(f"time budget {info['budget_s'] / 60:.1f} min: {info['steps']} of "
+                                      f"{info['requested_steps']} steps fit ({info['sec_per_step']:.3f} s/step after "
+                                      f"{info['at_step']} steps)")
+                    else:
+                        how = "replayed from the interrupted run" if info["replayed"] else (
+                            f"{info['sec_per_step']:.3f} s/step over the last steps")
+                        console.print(f"re-planned at step {info['at_step']}: {info['steps']} steps ({how})")
 
             def report(m: dict):
                 bar.update(task, completed=m["step"], total=m["steps_total"],

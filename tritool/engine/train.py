@@ -4,13 +4,14 @@ Determinism and exact resume: every source of randomness in a step (which frames
 stratified jitter in the renderer) is seeded from (seed, step, rank), so a run resumed from a checkpoint
 at step k replays steps k+1.. exactly as an uninterrupted run would (bit-for-bit on CPU).
 
-Time budget (`train.time_budget_s`, `fit --time-budget-min`): the run times its steps until the end of the
-lr warm-up (at least BUDGET_PROBE_STEPS; the speed over the second half of that window, so start-up does not
-count), then fixes its step count once to what fits the rest of the budget
-at that speed (BUDGET_MARGIN of it, never more than train.steps) and records it (config.json `train.steps`
-and `time_budget`). Warm-up lr does not depend on the total, so the run is then exactly `--steps <planned>`:
-same cosine ending at its floor, same determinism, same exact resume (a resume keeps the plan and the
-time already spent). Should the machine slow down after the plan, the run stops at the budget anyway and
+Threads (engine/threads.py): a new run uses `train.threads` (--threads), else an OMP_NUM_THREADS the user
+set, else one thread per core found idle at its start; the count is saved as `train.threads` and a resume
+sets it again (results depend on it).
+
+Time budget (`train.time_budget_s`, `fit --time-budget-min`; engine/budget.py): the step count is planned
+at the end of the warm-up and re-planned as the measured speed changes, the cosine following each plan to
+its floor; every plan is recorded (config.json and each checkpoint `time_budget`), so a resume replays
+them. Should the machine slow down faster than the plans can follow, the run stops at the budget and
 says so (model.pt records `stopped_by`).
 """
 
@@ -31,11 +32,14 @@ import torch
 import torch.distributed as dist
 
 from tritool import __version__
-from tritool.atomic import write_json_atomic
+from tritool.atomic import write_bytes_atomic, write_json_atomic
 from tritool.data.dataset import FrameDataset, FrameLoader
+from tritool.engine.budget import (BUDGET_MARGIN, BUDGET_PROBE_STEPS, Plan, TimeBudget,  # noqa: F401
+                                   budget_plan_step, planned_steps)
 from tritool.engine.checkpoint import (CKPT_DIR, CONFIG, FINAL, METRICS, build_model, checkpoints, config_of,  # noqa: F401
                                        load_checkpoint, load_model, run_artefacts, run_config, save_checkpoint)
 from tritool.engine.config import FitConfig
+from tritool.engine.threads import ThreadChoice, check_threads, resolve_threads
 from tritool.errors import TritoolError
 
 
@@ -100,11 +104,15 @@ def step_generator(seed: int, step: int, rank: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(np.random.default_rng([seed, step, rank, 7]).integers(2**62)))
 
 
-def lr_at(step: int, cfg) -> float:
-    """Linear warm-up then cosine decay to lr * min_lr_ratio."""
+def lr_at(step: int, cfg, budget: TimeBudget | None = None) -> float:
+    """Linear warm-up then cosine decay to lr * min_lr_ratio at cfg.steps, or, in a time-budgeted run, along
+    its plans (`TimeBudget.progress`)."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
-    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    if budget is not None:
+        progress = budget.progress(step, cfg.warmup_steps)
+    else:
+        progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
@@ -206,25 +214,16 @@ class FitInterrupted(KeyboardInterrupt):
                 f"step {self.start} is kept); rerun with --resume to continue")
 
 
-# ------------------------------------------------------------------------------------------ time budget
-
-BUDGET_PROBE_STEPS = 5  # steps timed at least before a time budget fixes the step count
-BUDGET_MARGIN = 0.95  # the plan uses this fraction of the remaining budget (step times vary on busy machines)
+# ------------------------------------------------------------------------------------------ checks
 
 
-def budget_plan_step(tc) -> int:
-    """The step after which a time-budgeted run fixes its step count: the end of the lr warm-up (warm-up
-    lr does not depend on the total, so the run equals `--steps <planned>` exactly), at least a few steps
-    (with a warm-up shorter than BUDGET_PROBE_STEPS the steps between use the requested total's cosine)."""
-    return max(int(tc.warmup_steps), BUDGET_PROBE_STEPS)
-
-
-def planned_steps(step: int, elapsed_s: float, budget_s: float, sec_per_step: float, max_steps: int,
-                  margin: float = BUDGET_MARGIN) -> int:
-    """Total steps that fit the budget at the measured speed: step + what the rest of the budget buys,
-    never more than the requested steps and never fewer than those already done."""
-    left = max(0.0, budget_s - elapsed_s) * margin
-    return int(min(max_steps, step + math.floor(left / max(sec_per_step, 1e-9))))
+def check_new_run(cfg: FitConfig) -> None:
+    """What a new run's configuration must satisfy, checked before anything is written."""
+    steps = cfg.train.steps
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise TritoolError(f"train.steps must be a whole number of steps, at least 1; got {steps!r}")
+    if cfg.train.threads is not None:
+        check_threads(cfg.train.threads, "train.threads")
 
 
 def _from_rank0(values: list[float], d: DistInfo, dev) -> list[float]:
@@ -244,21 +243,32 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
         on_event: Callable[[str, dict], None] | None = None, clock: Callable[[], float] = time.perf_counter) -> dict:
     """Train; returns the last logged metrics. Writes config.json, metrics.jsonl, checkpoints/, model.pt.
 
-    on_event("start", {start, steps, resumed}) before the first step, ("plan", {...}) when a time budget
-    fixes the step count. `clock` is the wall clock the time budget reads (tests pass a fake one).
+    on_event("start", {start, steps, resumed, threads, threads_chosen}) before the first step, ("plan",
+    {...}) when a time budget plans or re-plans the step count. `clock` is the wall clock the time budget
+    reads (tests pass a fake one). Sets torch's intra-op thread count for the run (restored on return).
     Ctrl-C / SIGTERM raise FitInterrupted after saving a checkpoint when a step ran.
     """
+    threads_before = torch.get_num_threads()
+    try:
+        return _fit(data, run_dir, cfg, resume, on_step, device, on_event, clock)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _fit(data, run_dir, cfg, resume, on_step, device, on_event, clock) -> dict:
     from tritool.data.shards import ShardSet
     from tritool.model.losses import ReconstructionLoss
 
     d = init_distributed()
     run_dir = Path(run_dir)
     dev = torch.device(device or (f"cuda:{d.local_rank}" if torch.cuda.is_available() else "cpu"))
+    if not resume:
+        check_new_run(cfg)
     check_run_dir(run_dir, resume)
     if d.world > 1:
         dist.barrier()  # every rank has looked at --out before rank 0 writes into it
 
-    start, state, elapsed0, saved_cameras = 0, None, 0.0, None
+    start, state, elapsed0, saved_cameras, budget = 0, None, 0.0, None, None
     if resume:
         ck = checkpoints(run_dir)[-1]
         state = load_checkpoint(ck)
@@ -272,14 +282,26 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
         if missing:
             raise TritoolError(f"--resume: the run trained on scene(s) {missing}, which --data lacks", data)
         start, elapsed0 = int(state["step"]), float(state.get("train_elapsed_s", 0.0))
-        budget = dict(saved.get("time_budget") or {})
+        if saved.get("time_budget"):
+            budget = TimeBudget.from_record(saved["time_budget"], budget_plan_step(cfg.train), start,
+                                            state.get("budget_window_s") or (), later=_saved_budget(run_dir), where=ck)
         saved_cameras = saved.get("cameras")
+        if cfg.train.threads is not None:
+            threads = ThreadChoice(check_threads(cfg.train.threads, f"{ck}: train.threads"), "the run's record",
+                                   saved.get("thread_choice", {}).get("cores") or 0)
+        else:  # a run from before the count was recorded ran with torch's default
+            threads = ThreadChoice(torch.get_num_threads(), "torch's default (the run recorded no count)", 0)
+        thread_choice = saved.get("thread_choice") or threads.as_dict()
     else:
         train_scenes, heldout = run_scenes(data, cfg.train.val_scenes)
-        budget = {}
+        threads = resolve_threads(cfg.train.threads)
+        thread_choice = threads.as_dict()
+    n_threads = int(_from_rank0([float(threads.threads)], d, dev)[0])  # every rank computes alike
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, threads=n_threads))
     tc = cfg.train
-    if tc.time_budget_s and not budget:
-        budget = {"budget_s": float(tc.time_budget_s), "requested_steps": tc.steps, "planned_steps": None}
+    if tc.time_budget_s and budget is None:
+        budget = TimeBudget(tc.time_budget_s, tc.steps, budget_plan_step(tc))
+    torch.set_num_threads(n_threads)
 
     created_dir = not run_dir.exists()
     wrote_config = False
@@ -296,9 +318,9 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
         if saved_cameras is not None and dataset.cameras != saved_cameras:
             raise TritoolError(f"--resume: the run trained on cameras {saved_cameras}, --data gives {dataset.cameras}", data)
         run = {"data": str(data), "cameras": dataset.cameras, "train_scenes": train_scenes,
-               "heldout_scenes": heldout, "tritool_version": __version__}
+               "heldout_scenes": heldout, "thread_choice": thread_choice, "tritool_version": __version__}
         if budget:
-            run["time_budget"] = budget
+            run["time_budget"] = budget.record()
         torch.manual_seed(tc.seed)
         model = build_model(cfg).to(dev)
         optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
@@ -313,19 +335,22 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
 
         if d.is_main:
             run_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(run_dir / CONFIG, run_config(cfg, run))
+            _write_config(run_dir, cfg, run, budget)
             wrote_config = True
-        sampler = StepBatchSampler(len(dataset), tc.frames_per_step, tc.seed, start, tc.steps, d)
+            if resume:
+                _keep_log_upto(run_dir / METRICS, start)
+        # a time budget may plan more steps later (never more than the requested)
+        sampler = StepBatchSampler(len(dataset), tc.frames_per_step, tc.seed, start,
+                                   budget.requested if budget else tc.steps, d)
         loader = FrameLoader(dataset, batch_sampler=sampler, workers=tc.num_workers, device=dev)  # decodes ahead
         if on_event:
-            on_event("start", {"start": start, "steps": tc.steps, "resumed": resume})
+            on_event("start", {"start": start, "steps": tc.steps, "resumed": resume, "threads": n_threads,
+                               "threads_chosen": threads.describe()})
         t_loop0 = clock()
-        # (step, elapsed) where the budget's speed measurement starts: half-way from this process's first step
-        # to the plan step, so start-up (loader workers importing torch beside the first steps) is not counted
-        speed_from = start + max(1, (budget_plan_step(tc) - start) // 2)
-        first_done_at = None
-        if budget and elapsed0 >= budget["budget_s"] and step < tc.steps:
-            stop_reason = "time_budget"
+        if budget:
+            budget.start_process(start, elapsed0)
+            if elapsed0 >= budget.budget_s and step < tc.steps:
+                stop_reason = "time_budget"
         batches = iter(loader)
         while step < tc.steps and stop_reason is None:
             t0 = clock()
@@ -339,8 +364,9 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
             batch = {k: v.to(dev, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
             origins, dirs, target, target_depth, n_rand = select_rays(
                 batch, tc.rays_per_step, tc.lpips_patches, tc.patch_size, tc.patch_stride, g)
+            lr = lr_at(step, tc, budget)
             for group in optimizer.param_groups:
-                group["lr"] = lr_at(step, tc)
+                group["lr"] = lr
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
                 out = net(batch["images"], batch["K"], batch["T_ego_cam"], origins.to(dev), dirs.to(dev))
             loss, parts = _loss(loss_fn, out, target, target_depth, n_rand, tc)
@@ -356,26 +382,31 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
             elapsed = elapsed0 + (now - t_loop0)
             last = {"step": step, "loss": float(loss.detach()), **{k: float(v) for k, v in parts.items()},
                     "train_psnr": float(-10 * torch.log10(mse.clamp_min(1e-10))), "grad_norm": float(gnorm),
-                    "lr": lr_at(step - 1, tc), "step_time_s": dt, "data_wait_s": t_data - t0,
+                    "lr": lr, "step_time_s": dt, "data_wait_s": t_data - t0,
                     "rays_per_s": origins.shape[0] * origins.shape[1] * d.world / max(dt, 1e-9),
                     "steps_total": tc.steps, "train_elapsed_s": elapsed, **_device_memory(dev)}
             if budget:
-                if first_done_at is None or step <= speed_from:
-                    first_done_at = (step, elapsed)
-                cfg, stop_reason = _apply_budget(cfg, budget, step, elapsed, first_done_at, d, dev, last)
-                tc = cfg.train
-                if last.get("planned_steps") is not None:
-                    run["time_budget"] = budget
+                plan, over = _budget_step(budget, step, elapsed, d, dev)
+                if plan is not None:
+                    first, replayed = not budget.plans, bool(budget.replay)
+                    budget.accept(plan)
+                    cfg = dataclasses.replace(cfg, train=dataclasses.replace(tc, steps=plan.steps))
+                    tc = cfg.train
+                    last["planned_steps"] = last["steps_total"] = plan.steps
+                    run["time_budget"] = budget.record()
                     if d.is_main:
-                        write_json_atomic(run_dir / CONFIG, run_config(cfg, run))
+                        _write_config(run_dir, cfg, run, budget)
                     if on_event:
-                        on_event("plan", dict(budget))
+                        on_event("plan", {"budget_s": budget.budget_s, "requested_steps": budget.requested,
+                                          **plan.as_dict(), "first": first, "replayed": replayed})
+                if over and step < tc.steps:
+                    stop_reason = "time_budget"
             if d.is_main:
                 if step % tc.log_every == 0 or step == tc.steps or step == start + 1 or stop_reason:
                     with open(run_dir / METRICS, "a") as f:
                         f.write(json.dumps(last) + "\n")
                 if step % tc.checkpoint_every == 0 and step < tc.steps and not stop_reason:
-                    _checkpoint(run_dir, model, optimizer, step, cfg, run, tc.keep_checkpoints, elapsed)
+                    _checkpoint(run_dir, model, optimizer, step, cfg, run, tc.keep_checkpoints, elapsed, budget)
                 if on_step:
                     on_step(last)
     except KeyboardInterrupt:
@@ -390,7 +421,7 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
     if d.is_main:
         if step > start:
             elapsed = elapsed0 + (clock() - t_loop0)
-            saved = _checkpoint(run_dir, model, optimizer, step, cfg, run, tc.keep_checkpoints, elapsed)
+            saved = _checkpoint(run_dir, model, optimizer, step, cfg, run, tc.keep_checkpoints, elapsed, budget)
         elif interrupted:
             _forget_unstarted_run(run_dir, created_dir, wrote_config and not resume)
         if not interrupted and (step >= tc.steps or stop_reason) and (step > start or not (run_dir / FINAL).exists()):
@@ -414,23 +445,68 @@ def _device_memory(dev) -> dict:
             "gpu_max_reserved_mb": torch.cuda.max_memory_reserved(dev) / 2**20}
 
 
-def _apply_budget(cfg: FitConfig, budget: dict, step: int, elapsed: float, first_done_at: tuple[int, float],
-                  d: DistInfo, dev, record: dict) -> tuple[FitConfig, str | None]:
-    """A time-budgeted run, after a step: fix the step count once at `budget_plan_step` from the measured
-    speed (from then on the run is exactly `fit --steps <planned>`: the cosine ends at its floor on time),
-    and stop at the budget if the machine slowed down after the plan. Updates `budget` and `record`."""
-    tc = cfg.train
-    if budget.get("planned_steps") is None and step >= budget_plan_step(tc):
-        s0, e0 = first_done_at
-        sec_per_step = (elapsed - e0) / (step - s0) if step > s0 else elapsed / max(step, 1)
-        n = planned_steps(step, elapsed, budget["budget_s"], sec_per_step, tc.steps)
-        n_f, sec_per_step = _from_rank0([float(n), sec_per_step], d, dev)
-        n = int(n_f)
-        budget.update(planned_steps=n, planned_at_step=step, sec_per_step=sec_per_step)
-        cfg = dataclasses.replace(cfg, train=dataclasses.replace(tc, steps=n))
-        record["planned_steps"] = record["steps_total"] = n
-    over = _from_rank0([float(elapsed >= budget["budget_s"])], d, dev)[0] > 0
-    return cfg, ("time_budget" if over and step < cfg.train.steps else None)
+def _budget_step(budget: TimeBudget, step: int, elapsed: float, d: DistInfo, dev) -> tuple[Plan | None, bool]:
+    """After a step of a time-budgeted run: rank 0's plan to make now (or None) and whether the budget is
+    spent, the same on every rank (time-based decisions must agree, or DDP ranks deadlock)."""
+    plan = budget.propose(step, elapsed)
+    vals = [1.0, float(plan.at_step), float(plan.steps), plan.sec_per_step] if plan else [0.0, 0.0, 0.0, 0.0]
+    vals = _from_rank0(vals + [float(elapsed >= budget.budget_s)], d, dev)
+    return (Plan(int(vals[1]), int(vals[2]), vals[3]) if vals[0] else None), vals[4] > 0
+
+
+def _write_config(run_dir: Path, cfg: FitConfig, run: dict, budget: TimeBudget | None) -> None:
+    """config.json: the run's config and facts; its time_budget also lists plans an interrupted process
+    recorded that this resumed one has yet to replay (so a second interruption does not lose them)."""
+    if budget is not None and budget.replay:
+        run = {**run, "time_budget": budget.record(pending=True)}
+    write_json_atomic(run_dir / CONFIG, run_config(cfg, run))
+
+
+def _saved_budget(run_dir: Path) -> dict | None:
+    """config.json's time_budget record (the plans made up to the interruption), None when unreadable."""
+    try:
+        with open(Path(run_dir) / CONFIG, "rb") as f:
+            record = json.loads(f.read(MAX_CONFIG_BYTES)).get("time_budget")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+MAX_CONFIG_BYTES = 16 << 20  # a config.json beyond this is not one tritool wrote (its plans are a few KB)
+MAX_LOG_LINE = 1 << 20  # a metrics.jsonl line beyond this is not one fit wrote (~0.5 KB)
+
+
+def _keep_log_upto(path: Path, step: int) -> None:
+    """Before a resumed run from a checkpoint at `step` logs: metrics.jsonl keeps the steps up to `step`,
+    each once (steps after the checkpoint are about to run again: an interrupted process may have logged
+    them, and they would appear twice), and drops a torn last line (a process killed mid-write). Rewritten
+    atomically, and only when that changes it."""
+    if not path.exists():
+        return
+    kept: dict[int, bytes] = {}
+    changed, prev = False, 0
+    with open(path, "rb") as f:
+        while True:
+            line = f.readline(MAX_LOG_LINE)
+            if not line:
+                break
+            if not line.endswith(b"\n"):  # torn, or longer than fit writes: drop it (and the rest of it)
+                changed = True
+                while line and not line.endswith(b"\n"):
+                    line = f.readline(MAX_LOG_LINE)
+                continue
+            try:
+                s = json.loads(line)["step"]
+            except (ValueError, TypeError, KeyError):
+                s = None
+            if isinstance(s, bool) or not isinstance(s, int) or not 0 < s <= step or s in kept:
+                changed = True
+                continue
+            changed |= s < prev
+            prev = s
+            kept[s] = line
+    if changed:
+        write_bytes_atomic(path, b"".join(kept[s] for s in sorted(kept)))
 
 
 def _loss(loss_fn, out: dict, target, target_depth, n_rand: int, tc):
@@ -447,9 +523,12 @@ def _loss(loss_fn, out: dict, target, target_depth, n_rand: int, tc):
                    target_depth[:, :n_rand] if target_depth is not None else None)
 
 
-def _checkpoint(run_dir, model, optimizer, step, cfg, run, keep, elapsed) -> Path:
+def _checkpoint(run_dir, model, optimizer, step, cfg, run, keep, elapsed, budget: TimeBudget | None) -> Path:
     path = run_dir / CKPT_DIR / f"step-{step:07d}.pt"
-    save_checkpoint(path, model, optimizer, step, cfg, run, extra={"train_elapsed_s": float(elapsed)})
+    extra = {"train_elapsed_s": float(elapsed)}
+    if budget is not None:  # the speed window, so a resume decides as this process would have
+        extra["budget_window_s"] = [float(x) for x in budget.window]
+    save_checkpoint(path, model, optimizer, step, cfg, run, extra=extra)
     for old in checkpoints(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
     return path
