@@ -15,6 +15,8 @@ Each benchmark runs in its own process (clean peak-memory numbers) and states it
   dataloader   training frames/s of the data path (7 real-size JPEG cameras -> 320x512 / 64x96, 0-2 workers)
                vs the full-decode + full-size undistort + INTER_AREA path it replaced
   policy       held-out planning: past-only / patch / triplane / Flex tokens, same policy (time vs patch tokens)
+  fit_busy     cpu-small fit steps/s quiet and beside a spinning process, one thread per core (before issue 22)
+               vs fit's default choice now; full runs only (four fit processes: 20-55 s even at --quick size)
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ BENCHES = {
     "shard_verify": (["shard_verify.py"], ["--quick"]),
     "dataloader": (["dataloader.py"], ["--quick"]),
     "policy": (["policy.py"], ["--quick"]),
+    "fit_busy": (["fit_busy.py"], None),  # None: not part of --quick (the suite runs --quick)
 }
 
 
@@ -53,13 +56,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="CI-sized configurations (smoke test)")
     ap.add_argument("--only", default=None, help="comma-separated subset")
     a = ap.parse_args(argv)
-    names = a.only.split(",") if a.only else list(BENCHES)
+    names = a.only.split(",") if a.only else [n for n in BENCHES if not (a.quick and BENCHES[n][1] is None)]
     report = {"benchmarks": {}, "quick": a.quick}
     with tempfile.TemporaryDirectory() as t:
         for name in names:
             script, quick_args = BENCHES[name]
             out = Path(t) / f"{name}.json"
-            cmd = [sys.executable, str(HERE / script[0]), "--out", str(out), *(quick_args if a.quick else [])]
+            quick = (quick_args or ["--quick"]) if a.quick else []
+            cmd = [sys.executable, str(HERE / script[0]), "--out", str(out), *quick]
             t0 = time.perf_counter()
             p = subprocess.run(cmd, capture_output=True, text=True)
             entry = {"command": " ".join(cmd[1:]), "seconds": time.perf_counter() - t0, "returncode": p.returncode}
