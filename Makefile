@@ -3,7 +3,8 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 TRI    := $(VENV)/bin/tritool
 DEMO   ?= runs/demo
-export OMP_NUM_THREADS ?= 2
+# No OMP_NUM_THREADS here: fit chooses its thread count from the idle cores (tritool/engine/threads.py); the
+# tests set 1 themselves (tests/conftest.py) and the benchmarks pass --threads.
 
 .PHONY: venv weights test demo bench gpu-check sample-data clean
 

@@ -5,8 +5,8 @@ issue 22 (torch's default: one per core) and with fit's default choice now (engi
     python benchmarks/fit_busy.py --quick --out q.json          # CI size (benchmarks/run_all.py --quick)
 
 Each case is one `python -m tritool fit` process, as a user starts it, with OMP_NUM_THREADS unset so the
-default is fit's own: `before` passes `--threads <cores>` (what torch picks by itself, and the Makefile's
-OMP_NUM_THREADS=2 on this project's 2-core machines), `after` passes nothing. The data is the bundled
+default is fit's own: `before` passes `--threads <cores>` (what torch picks by itself, and what the Makefile's
+OMP_NUM_THREADS=2 gave on this project's 2-core machines before issue 22), `after` passes nothing. The data is the bundled
 sample scene synth-0000 (7 cameras), cpu-small preset (quick: a tiny model, 64 rays), every step logged.
 A busy case starts `--busy` processes that spin in pure Python (`nice --nice`, each on its own CPU with
 `--pin`) half a second before fit and stops them when it ends, so fit's start-up probe sees them.

@@ -8,7 +8,7 @@ import pytest
 # tiny: a second thread only adds a barrier to each op, and on a busy 2-core machine each barrier waits for a time
 # slice (measured with one other busy process: a 16-channel 4x6 conv forward + backward 0.19 ms with 1 thread,
 # 25.6 ms with 2), which made the suite several times slower under load. A test whose proof needs a multi-threaded
-# pool sets OMP_NUM_THREADS for its own subprocess. This overrides `make test`'s OMP_NUM_THREADS=2 on purpose.
+# pool sets OMP_NUM_THREADS for its own subprocess. fit respects it (tritool/engine/threads.py), so no test fit probes.
 os.environ["OMP_NUM_THREADS"] = "1"
 if "torch" in sys.modules:  # loaded before this file (pytest.main() from a script): the variable came too late
     sys.modules["torch"].set_num_threads(1)

@@ -154,19 +154,24 @@ def test_budget_speed_skips_a_slow_start(shards, tmp_path):
     assert last["step"] == 30 and "stopped_by" not in last
 
 
-def test_budget_resume_keeps_plan_and_spent_time(shards, tmp_path):
-    cfg = tiny_fit_config(40, ["train.time_budget_s=20"])
-    straight = FakeClock()
+def _straight_and_interrupted(shards, tmp_path, cfg, tick=lambda step: 1.0, at=8):
+    """tmp_path/straight: the whole run; tmp_path/split: the same run interrupted (Ctrl-C) after step `at`."""
+    straight = FakeClock(tick)
     fit(shards, tmp_path / "straight", cfg, on_step=straight.on_step, clock=straight)
-    first = FakeClock()
+    first = FakeClock(tick)
 
-    def stop_at_8(m):
+    def stop(m):
         first.on_step(m)
-        if m["step"] == 8:
+        if m["step"] == at:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        fit(shards, tmp_path / "split", cfg, on_step=stop_at_8, clock=first)
+        fit(shards, tmp_path / "split", cfg, on_step=stop, clock=first)
+
+
+def test_budget_resume_keeps_plan_and_spent_time(shards, tmp_path):
+    cfg = tiny_fit_config(40, ["train.time_budget_s=20"])
+    _straight_and_interrupted(shards, tmp_path, cfg)
     ck = torch.load(tmp_path / "split" / "checkpoints" / "step-0000008.pt", map_location="cpu", weights_only=True)
     assert ck["train_elapsed_s"] == 8.0 and ck["config"]["time_budget"]["plans"] == [
         {"at_step": 5, "steps": 20, "sec_per_step": 1.0}]
@@ -199,17 +204,7 @@ def test_budget_resume_decides_as_the_uninterrupted_run(shards, tmp_path, monkey
     monkeypatch.setattr(budget_mod, "SPEED_WINDOW", 4)  # full of 1 s steps before the slow-down in both runs
     cfg = tiny_fit_config(60, ["train.time_budget_s=30"])
     tick = lambda step: 1.0 if step <= 14 else 3.0  # noqa: E731
-    straight = FakeClock(tick)
-    fit(shards, tmp_path / "straight", cfg, on_step=straight.on_step, clock=straight)
-    first = FakeClock(tick)
-
-    def stop_at_8(m):
-        first.on_step(m)
-        if m["step"] == 8:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        fit(shards, tmp_path / "split", cfg, on_step=stop_at_8, clock=first)
+    _straight_and_interrupted(shards, tmp_path, cfg, tick)
     again = FakeClock(tick)
     fit(shards, tmp_path / "split", cfg, resume=True, on_step=again.on_step, clock=again)
     plans = _plans(tmp_path / "straight")

@@ -5,8 +5,8 @@ outputs already exist, so a killed demo resumes where it stopped.
 
 fit runs under a wall-clock budget (DEMO_FIT_BUDGET_MIN): on this project's machine ~1,900 cpu-small steps
 fit (0.30 s/step, measured 2026-12-16) and the demo takes ~11.5 minutes; on a machine 2-3x slower (0.5-0.7 s/step) the
-budget fixes the step count after the warm-up (~800-1,100 steps by the budget's arithmetic, an estimate) so
-that the whole demo stays under 15 minutes (ingest, eval-recon and export: 2-3 minutes there, also estimated).
+budget plans the step count after the warm-up and re-plans it as the speed changes (~800-1,100 steps by the
+budget's arithmetic, an estimate) so that the whole demo stays under 15 minutes (ingest, eval-recon and export: 2-3 minutes there, also estimated).
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=REPO / "sample_data" / "nuscenes")
     ap.add_argument("--steps", type=int, default=None, help="fit steps (default: the cpu-small preset's)")
     ap.add_argument("--time-budget-min", type=float, default=DEMO_FIT_BUDGET_MIN,
-                    help="wall-clock budget of fit (the step count that fits is fixed after the warm-up)")
+                    help="wall-clock budget of fit (the step count that fits is planned after the warm-up, "
+                         "re-planned as the speed changes)")
     a = ap.parse_args(argv)
     out = a.out
     shards, run_dir, tokens, report = out / "shards", out / "run", out / "tokens", out / "report"
