@@ -39,7 +39,7 @@ from tritool.engine.budget import (BUDGET_MARGIN, BUDGET_PROBE_STEPS, Plan, Time
 from tritool.engine.checkpoint import (CKPT_DIR, CONFIG, FINAL, METRICS, build_model, checkpoints, config_of,  # noqa: F401
                                        load_checkpoint, load_model, run_artefacts, run_config, save_checkpoint)
 from tritool.engine.config import FitConfig
-from tritool.engine.threads import ThreadChoice, check_threads, resolve_threads
+from tritool.engine.threads import ThreadChoice, check_threads, cores_per_process, resolve_threads
 from tritool.errors import TritoolError
 
 
@@ -286,12 +286,14 @@ def _fit(data, run_dir, cfg, resume, on_step, device, on_event, clock) -> dict:
             budget = TimeBudget.from_record(saved["time_budget"], budget_plan_step(cfg.train), start,
                                             state.get("budget_window_s") or (), later=_saved_budget(run_dir), where=ck)
         saved_cameras = saved.get("cameras")
+        first_choice = saved.get("thread_choice") if isinstance(saved.get("thread_choice"), dict) else None
         if cfg.train.threads is not None:
             threads = ThreadChoice(check_threads(cfg.train.threads, f"{ck}: train.threads"), "the run's record",
-                                   saved.get("thread_choice", {}).get("cores") or 0)
+                                   cores_per_process())
         else:  # a run from before the count was recorded ran with torch's default
-            threads = ThreadChoice(torch.get_num_threads(), "torch's default (the run recorded no count)", 0)
-        thread_choice = saved.get("thread_choice") or threads.as_dict()
+            threads = ThreadChoice(torch.get_num_threads(), "torch's default (the run recorded no count)",
+                                   cores_per_process())
+        thread_choice = first_choice or threads.as_dict()  # how the run's count was chosen at its start
     else:
         train_scenes, heldout = run_scenes(data, cfg.train.val_scenes)
         threads = resolve_threads(cfg.train.threads)
