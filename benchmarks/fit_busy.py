@@ -2,11 +2,14 @@
 issue 22 (torch's default: one per core) and with fit's default choice now (engine/threads.py), in one run.
 
     python benchmarks/fit_busy.py --out r.json [--steps 60] [--busy 1] [--nice 0] [--pin] [--repeats 1]
+                                  [--policies before,after,passive,one]
     python benchmarks/fit_busy.py --quick --out q.json          # CI size (benchmarks/run_all.py --quick)
 
 Each case is one `python -m tritool fit` process, as a user starts it, with OMP_NUM_THREADS unset so the
 default is fit's own: `before` passes `--threads <cores>` (what torch picks by itself, and what the Makefile's
-OMP_NUM_THREADS=2 gave on this project's 2-core machines before issue 22), `after` passes nothing. The data is the bundled
+OMP_NUM_THREADS=2 gave on this project's 2-core machines before issue 22), `after` passes nothing; the
+optional `passive` is `before` with OMP_WAIT_POLICY=PASSIVE in fit's environment (libgomp threads sleep at
+barriers instead of spinning; it has to be set before torch loads libgomp) and `one` is `--threads 1`. The data is the bundled
 sample scene synth-0000 (7 cameras), cpu-small preset (quick: a tiny model, 64 rays), every step logged.
 A busy case starts `--busy` processes that spin in pure Python (`nice --nice`, each on its own CPU with
 `--pin`) half a second before fit and stops them when it ends, so fit's start-up probe sees them.
@@ -56,7 +59,7 @@ def stop(procs: list[subprocess.Popen]) -> None:
         p.wait(timeout=10)
 
 
-def run_case(shards: Path, work: Path, name: str, threads: int | None, busy: int, a) -> dict:
+def run_case(shards: Path, work: Path, name: str, threads: int | None, extra_env: dict, busy: int, a) -> dict:
     run = work / name
     cmd = [sys.executable, "-m", "tritool", "fit", "--data", str(shards), "--out", str(run), "--preset", "cpu-small",
            "--steps", str(a.steps), "--set", "train.log_every=1", "--set", f"train.checkpoint_every={a.steps + 1}"]
@@ -66,6 +69,7 @@ def run_case(shards: Path, work: Path, name: str, threads: int | None, busy: int
         cmd += ["--threads", str(threads)]
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")
+    env.update(extra_env)
     load_before = os.getloadavg()
     spinners = start_spinners(busy, a.nice, a.pin) if busy else []
     try:
@@ -84,7 +88,8 @@ def run_case(shards: Path, work: Path, name: str, threads: int | None, busy: int
     steady = log[skip:]
     span = steady[-1]["train_elapsed_s"] - log[skip - 1]["train_elapsed_s"] if skip else steady[-1]["train_elapsed_s"]
     times = sorted(m["step_time_s"] for m in steady)
-    return {"case": name, "busy_processes": busy, "threads_asked": threads, "threads": cfg["train"]["threads"],
+    return {"case": name, "busy_processes": busy, "threads_asked": threads, "env": extra_env,
+            "threads": cfg["train"]["threads"],
             "thread_choice": cfg["thread_choice"], "steps_timed": len(steady), "steps_per_s": len(steady) / span,
             "step_time_s_median": statistics.median(times), "step_time_s_p90": times[int(0.9 * (len(times) - 1))],
             "step_time_s_max": times[-1], "wall_s": wall, "load_avg_before": load_before}
@@ -99,6 +104,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--nice", type=int, default=0, help="their nice level (the issue's case: 19)")
     ap.add_argument("--pin", action="store_true", help="pin each spinner to one CPU")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--policies", default="before,after", help="of before, after, passive, one")
     ap.add_argument("--quick", action="store_true", help="CI size: tiny model, 4 steps")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per fit")
     a = ap.parse_args(argv)
@@ -110,6 +116,11 @@ def main(argv=None) -> dict:
     from tritool.engine.threads import cores_per_process
 
     cores = cores_per_process()
+    known = {"before": (cores, {}), "after": (None, {}), "passive": (cores, {"OMP_WAIT_POLICY": "PASSIVE"}),
+             "one": (1, {})}
+    policies = a.policies.split(",")
+    if not {"before", "after"} <= set(policies) or not set(policies) <= set(known):
+        ap.error(f"--policies: before and after, and any of {sorted(known)}")
     uptime_start = os.getloadavg()
     results = []
     with tempfile.TemporaryDirectory() as t:
@@ -118,11 +129,12 @@ def main(argv=None) -> dict:
                IngestOptions(command="bench"))
         for r in range(a.repeats):
             for load, busy in (("quiet", 0), ("busy", a.busy)):
-                for policy, threads in (("before", cores), ("after", None)):
-                    res = run_case(work / "s", work, f"{load}-{policy}-{r}", threads, busy, a)
+                for policy in policies:
+                    threads, extra_env = known[policy]
+                    res = run_case(work / "s", work, f"{load}-{policy}-{r}", threads, extra_env, busy, a)
                     res.update(load=load, policy=policy, repeat=r)
                     results.append(res)
-                    print(f"{load:5s} {policy:6s} {res['threads']} thread(s): {res['steps_per_s']:.2f} steps/s, "
+                    print(f"{load:5s} {policy:7s} {res['threads']} thread(s): {res['steps_per_s']:.2f} steps/s, "
                           f"step median {res['step_time_s_median']:.3f} s, p90 {res['step_time_s_p90']:.3f}, "
                           f"max {res['step_time_s_max']:.3f} (probe: {res['thread_choice']})", file=sys.stderr,
                           flush=True)
@@ -130,19 +142,19 @@ def main(argv=None) -> dict:
     def sps(load, policy):
         return statistics.median(x["steps_per_s"] for x in results if x["load"] == load and x["policy"] == policy)
 
-    summary = {load: {"before_steps_per_s": sps(load, "before"), "after_steps_per_s": sps(load, "after"),
-                      "after_over_before": sps(load, "after") / sps(load, "before")} for load in ("quiet", "busy")}
-    summary["busy_over_quiet"] = {p: sps("busy", p) / sps("quiet", p) for p in ("before", "after")}
+    summary = {load: {**{f"{p}_steps_per_s": sps(load, p) for p in policies},
+                      **{f"{p}_over_before": sps(load, p) / sps(load, "before") for p in policies if p != "before"}}
+               for load in ("quiet", "busy")}
+    summary["busy_over_quiet"] = {p: sps("busy", p) / sps("quiet", p) for p in policies}
     report = {"benchmark": "fit_busy", "baseline": f"before: --threads {cores} (one per core, torch's default)",
               "cores": cores, "steps": a.steps, "skip": a.skip, "busy": a.busy, "nice": a.nice, "pin": a.pin,
               "quick": a.quick, "summary": summary, "results": results, "load_avg_at_start": uptime_start,
               "load_avg_at_end": os.getloadavg()}
     for load in ("quiet", "busy"):
         s = summary[load]
-        print(f"{load}: before {s['before_steps_per_s']:.2f} steps/s, after {s['after_steps_per_s']:.2f} "
-              f"(after/before {s['after_over_before']:.2f})", file=sys.stderr)
-    print(f"busy/quiet: before {summary['busy_over_quiet']['before']:.2f}, after {summary['busy_over_quiet']['after']:.2f}",
-          file=sys.stderr)
+        print(f"{load}: " + ", ".join(f"{p} {s[f'{p}_steps_per_s']:.2f} steps/s" for p in policies) + "; over before: "
+              + ", ".join(f"{p} {s[f'{p}_over_before']:.2f}" for p in policies if p != "before"), file=sys.stderr)
+    print("busy/quiet: " + ", ".join(f"{p} {v:.2f}" for p, v in summary["busy_over_quiet"].items()), file=sys.stderr)
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(report, indent=2) + "\n")
