@@ -11,7 +11,10 @@ how many of its cores are idle and uses one thread per idle core (`choose_thread
 
 The probe (`idle_cores`) reads the kernel's per-CPU time counters (/proc/stat) twice, PROBE_S apart,
 for the CPUs this process may run on, while this process sleeps: the idle + iowait share of that interval
-is what other processes left free (a `nice` process counts as busy: its time slices still stall a barrier).
+is what other processes left free. A `nice` process counts as busy: the issue measured 4 s spikes of a
+2-thread fit beside a `nice -n 19` process, while benchmarks/fit_busy.py here saw none (2 threads 3.33 steps/s
+beside it, 1 thread 2.85: the one case where this rule costs, 14%); beside a nice-0 process 2 threads lose
+2.5x, so the rule takes the smaller worst case.
 Where /proc/stat is missing (not Linux) there is no probe and every core is used (torch's own default).
 
 The count changes output bytes (reductions split by thread), so it is part of a run: saved as
