@@ -15,6 +15,7 @@ Each benchmark runs in its own process (clean peak-memory numbers) and states it
   dataloader   training frames/s of the data path (7 real-size JPEG cameras -> 320x512 / 64x96, 0-2 workers)
                vs the full-decode + full-size undistort + INTER_AREA path it replaced
   policy       held-out planning: past-only / patch / triplane / Flex tokens, same policy (time vs patch tokens)
+  budget_replan fit's time budget on simulated step times (slow-downs, spikes): finished inside? vs one fixed plan
   fit_busy     cpu-small fit steps/s quiet and beside a spinning process, one thread per core (before issue 22)
                vs fit's default choice now; full runs only (four fit processes: 20-55 s even at --quick size)
 """
@@ -46,6 +47,7 @@ BENCHES = {
     "shard_verify": (["shard_verify.py"], ["--quick"]),
     "dataloader": (["dataloader.py"], ["--quick"]),
     "policy": (["policy.py"], ["--quick"]),
+    "budget_replan": (["budget_replan.py"], ["--quick"]),
     "fit_busy": (["fit_busy.py"], None),  # None: not part of --quick (the suite runs --quick)
 }
 

@@ -16,8 +16,10 @@ the budget stays as a last resort (a machine that slows down faster than the win
 
 Exact resume: every plan (step, total, speed) is recorded (config.json and each checkpoint `time_budget`
 `plans`) and the schedule is a function of the recorded plans only. A checkpoint also keeps the speed
-window, so a resumed run that sees the same step times decides as an uninterrupted one would (its first
-RESUME_SKIP_STEPS steps, the new process's start-up, are not added to the window). Resuming from an older
+window, so a resumed run decides as an uninterrupted one would once its window holds the same step times
+(tested with a fake clock). Its first RESUME_SKIP_STEPS steps, the new process's start-up, are not added to
+the window, so where the step times changed around the resume its next decisions can differ (they are
+recorded all the same, and a later resume replays them). Resuming from an older
 checkpoint replays the plans the interrupted process recorded after it (from config.json) instead of
 measuring anew, so the replayed steps are the steps that process logged.
 """
@@ -30,9 +32,9 @@ from dataclasses import dataclass
 
 BUDGET_PROBE_STEPS = 5  # steps timed at least before a time budget fixes the step count
 BUDGET_MARGIN = 0.95  # a plan uses this fraction of the remaining budget (step times vary on busy machines)
-SPEED_WINDOW = 50  # the speed of a re-plan: mean duration of this many recent steps (a shorter window chases
-# the noise of a spiky machine: simulated 4.5 s spikes in 1 of 15 steps of 0.44 s gave 107 re-plans with 20
-# steps against 59 with 50; a 3x slow-down 100 steps before the end still finished inside the budget with 50)
+SPEED_WINDOW = 50  # the speed of a re-plan: mean duration of this many recent steps. A shorter one chases the
+# noise of a spiky machine (benchmarks/budget_replan.py, 4.5 s spikes in 1 of 15 steps of 0.44 s: 85 plans with
+# 20 steps, 59 with 50); with 50 a 3x slow-down at step 1,800 of 1,902 planned still finished inside (599.4 s of 600)
 REPLAN_UP_SLACK = 0.10  # plan more steps when this fraction of the whole budget would be left unused
 RESUME_SKIP_STEPS = 5  # a resumed process's first steps (start-up) are not added to the speed window
 
