@@ -13,7 +13,6 @@ then the hard stop), on the same step times.
 from __future__ import annotations
 
 import argparse
-import json
 import random
 import sys
 from pathlib import Path
@@ -90,8 +89,9 @@ def main(argv=None) -> dict:
               "all_finished_inside": all(r["replanning"]["finished_schedule"] and r["replanning"]["elapsed_s"] <= a.budget_s
                                          for r in results.values())}
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(report, indent=2) + "\n")
+        from tritool.atomic import write_json_atomic
+
+        write_json_atomic(a.out, report)
     return report
 
 

@@ -156,8 +156,9 @@ def main(argv=None) -> dict:
               + ", ".join(f"{p} {s[f'{p}_over_before']:.2f}" for p in policies if p != "before"), file=sys.stderr)
     print("busy/quiet: " + ", ".join(f"{p} {v:.2f}" for p, v in summary["busy_over_quiet"].items()), file=sys.stderr)
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(report, indent=2) + "\n")
+        from tritool.atomic import write_json_atomic
+
+        write_json_atomic(a.out, report)
     return report
 
 
