@@ -89,7 +89,7 @@ def run_case(shards: Path, work: Path, name: str, threads: int | None, extra_env
     span = steady[-1]["train_elapsed_s"] - log[skip - 1]["train_elapsed_s"] if skip else steady[-1]["train_elapsed_s"]
     times = sorted(m["step_time_s"] for m in steady)
     return {"case": name, "busy_processes": busy, "threads_asked": threads, "env": extra_env,
-            "threads": cfg["train"]["threads"],
+            "threads": cfg["thread_choice"]["threads"],
             "thread_choice": cfg["thread_choice"], "steps_timed": len(steady), "steps_per_s": len(steady) / span,
             "step_time_s_median": statistics.median(times), "step_time_s_p90": times[int(0.9 * (len(times) - 1))],
             "step_time_s_max": times[-1], "wall_s": wall, "load_avg_before": load_before}

@@ -54,7 +54,7 @@ def test_resume_is_bit_exact(shards, tmp_path):
     finally:
         torch.set_num_threads(1)
     saved = json.loads((tmp_path / "split" / "config.json").read_text())
-    assert saved["train"]["threads"] == 1 and saved["thread_choice"]["chosen_by"] == "OMP_NUM_THREADS"
+    assert {k: saved["thread_choice"][k] for k in ("threads", "chosen_by")} == {"threads": 1, "chosen_by": "OMP_NUM_THREADS"}
     a, b = _params(tmp_path / "straight" / "model.pt"), _params(tmp_path / "split" / "model.pt")
     assert a.keys() == b.keys()
     for k in a:

@@ -249,7 +249,7 @@ def test_budget_resume_from_an_older_checkpoint_replays_the_recorded_plans(shard
 
 def test_resume_of_a_run_saved_before_replanning_and_thread_counts(shards, tmp_path):
     """Compatibility guard (passes on the old code too): a checkpoint written before issue 22 (one fixed plan
-    `planned_steps`, no `train.threads`) resumes: its plan becomes the first of `plans`, the thread count is
+    `planned_steps`, no `thread_choice`) resumes: its plan becomes the first of `plans`, the thread count is
     torch's default (what that run used), and with the plan at the warm-up's end the schedule is unchanged."""
     cfg = tiny_fit_config(40, ["train.time_budget_s=20", "train.warmup_steps=5"])
     _straight_and_interrupted(shards, tmp_path, cfg)
@@ -265,6 +265,6 @@ def test_resume_of_a_run_saved_before_replanning_and_thread_counts(shards, tmp_p
     fit(shards, tmp_path / "split", cfg, resume=True, on_step=again.on_step, clock=again)
     saved = json.loads((tmp_path / "split" / "config.json").read_text())
     assert saved["time_budget"]["plans"] == [{"at_step": 5, "steps": 20, "sec_per_step": 1.0}]
-    assert saved["train"]["threads"] == 1 and saved["thread_choice"]["chosen_by"].startswith("torch's default")
+    assert saved["thread_choice"]["threads"] == 1 and saved["thread_choice"]["chosen_by"].startswith("torch's default")
     a, b = _params(tmp_path / "straight" / "model.pt"), _params(tmp_path / "split" / "model.pt")
     assert all(torch.equal(a[k], b[k]) for k in a)

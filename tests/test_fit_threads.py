@@ -37,7 +37,7 @@ def test_resolve_threads_precedence(monkeypatch):
     monkeypatch.setattr(threads_mod, "cores_per_process", lambda: 2)
     probe = lambda: 0.9  # noqa: E731  one core busy
     assert resolve_threads(3, {"OMP_NUM_THREADS": "1"}, probe).as_dict() == {
-        "chosen_by": "--threads", "cores": 2, "idle_cores": None}
+        "threads": 3, "chosen_by": "--threads", "cores": 2, "idle_cores": None}
     c = resolve_threads(None, {"OMP_NUM_THREADS": "4"}, probe)
     assert (c.threads, c.chosen_by) == (4, "OMP_NUM_THREADS")
     for env in ({}, {"OMP_NUM_THREADS": ""}, {"OMP_NUM_THREADS": "4,2"}):
@@ -69,8 +69,8 @@ def test_fit_records_the_probes_choice(shards, tmp_path, monkeypatch):
     fit(shards, tmp_path / "r", tiny_fit_config(2), on_step=lambda m: seen.append(torch.get_num_threads()),
         on_event=lambda k, i: events.append(i) if k == "start" else None)
     cfg = json.loads((tmp_path / "r" / "config.json").read_text())
-    assert cfg["train"]["threads"] == 1 and seen == [1, 1]
-    assert cfg["thread_choice"] == {"chosen_by": "probe", "cores": 2, "idle_cores": 0.6}
+    assert seen == [1, 1] and cfg["train"]["threads"] is None  # the config keeps what was asked: automatic
+    assert cfg["thread_choice"] == {"threads": 1, "chosen_by": "probe", "cores": 2, "idle_cores": 0.6}
     assert events[0]["threads_chosen"] == "1 intra-op thread (0.60 idle of 2 cores at start)"
     ck = torch.load(tmp_path / "r" / "model.pt", map_location="cpu", weights_only=True)
-    assert ck["config"]["train"]["threads"] == 1 and torch.get_num_threads() == before
+    assert ck["config"]["thread_choice"]["threads"] == 1 and torch.get_num_threads() == before

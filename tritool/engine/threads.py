@@ -18,8 +18,9 @@ beside it, 1 thread 2.85: the one case where this rule costs, 14%); beside a nic
 Where /proc/stat is missing (not Linux) there is no probe and every core is used (torch's own default).
 
 The count changes output bytes (reductions split by thread), so it is part of a run: saved as
-`train.threads` (config.json and every checkpoint) and a resume sets the recorded count whatever the
-machine, the environment or the options say.
+`thread_choice` (config.json and every checkpoint: the count, how it was chosen, what the probe saw; the
+train config keeps what was asked, `train.threads`, None for automatic) and a resume sets the recorded
+count whatever the machine, the environment or the options say.
 """
 
 from __future__ import annotations
@@ -101,7 +102,8 @@ class ThreadChoice:
     idle_cores: float | None = None  # what the probe measured (chosen_by "probe")
 
     def as_dict(self) -> dict:
-        return {"chosen_by": self.chosen_by, "cores": self.cores, "idle_cores": self.idle_cores}
+        return {"threads": self.threads, "chosen_by": self.chosen_by, "cores": self.cores,
+                "idle_cores": self.idle_cores}
 
     def describe(self) -> str:
         n = f"{self.threads} intra-op thread{'s' if self.threads != 1 else ''}"

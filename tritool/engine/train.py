@@ -5,7 +5,7 @@ stratified jitter in the renderer) is seeded from (seed, step, rank), so a run r
 at step k replays steps k+1.. exactly as an uninterrupted run would (bit-for-bit on CPU).
 
 Threads (engine/threads.py): a new run uses `train.threads` (--threads), else an OMP_NUM_THREADS the user
-set, else one thread per core found idle at its start; the count is saved as `train.threads` and a resume
+set, else one thread per core found idle at its start; the count is saved (`thread_choice`) and a resume
 sets it again (results depend on it).
 
 Time budget (`train.time_budget_s`, `fit --time-budget-min`; engine/budget.py): the step count is planned
@@ -287,19 +287,20 @@ def _fit(data, run_dir, cfg, resume, on_step, device, on_event, clock) -> dict:
                                             state.get("budget_window_s") or (), later=_saved_budget(run_dir), where=ck)
         saved_cameras = saved.get("cameras")
         first_choice = saved.get("thread_choice") if isinstance(saved.get("thread_choice"), dict) else None
-        if cfg.train.threads is not None:
-            threads = ThreadChoice(check_threads(cfg.train.threads, f"{ck}: train.threads"), "the run's record",
-                                   cores_per_process())
+        if first_choice is not None and "threads" in first_choice:
+            threads = ThreadChoice(check_threads(first_choice["threads"], f"{ck}: thread_choice.threads"),
+                                   "the run's record", cores_per_process())
         else:  # a run from before the count was recorded ran with torch's default
             threads = ThreadChoice(torch.get_num_threads(), "torch's default (the run recorded no count)",
                                    cores_per_process())
-        thread_choice = first_choice or threads.as_dict()  # how the run's count was chosen at its start
+            first_choice = None
     else:
         train_scenes, heldout = run_scenes(data, cfg.train.val_scenes)
         threads = resolve_threads(cfg.train.threads)
-        thread_choice = threads.as_dict()
+        first_choice = None
     n_threads = int(_from_rank0([float(threads.threads)], d, dev)[0])  # every rank computes alike
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, threads=n_threads))
+    # the run's count and how it was chosen at its start (a resume keeps the first record)
+    thread_choice = first_choice or {**threads.as_dict(), "threads": n_threads}
     tc = cfg.train
     if tc.time_budget_s and budget is None:
         budget = TimeBudget(tc.time_budget_s, tc.steps, budget_plan_step(tc))
