@@ -87,6 +87,21 @@ def test_intrinsics_checks_word_each_problem():
     ]
 
 
+def test_ftheta_distortion_checks():
+    f = make_frames(1)[0]
+    a, b, c = f.cameras[:3]
+    for cam in (a, b, c):
+        cam.distortion_model = "ftheta"
+    a.distortion = np.array([0.0, 500.0, 0, 0, 0, 0.0, 0.002, 0, 0, 0])  # fine
+    b.distortion = np.array([0.0, 500.0, 0, 0, 0])  # the backward polynomial missing
+    c.distortion = np.array([0.0, -500.0, 0, 0, 0, 0.0, 0.002, 0, 0, 0])  # falls from the axis
+    wb, wc = (f"camera {x.name}" + (f" ({x.source_ref})" if x.source_ref else "") for x in (b, c))
+    assert frame_problems(f) == [
+        f"{wb} ftheta distortion has 5 coefficients, expected 10 (fw_poly_0..4, bw_poly_0..4)",
+        f"{wc} ftheta fw_poly [0.0, -500.0, 0.0, 0.0, 0.0] does not rise at theta = 0 (need fw_poly_1 > 0)",
+    ]
+
+
 def test_nuscenes_frames_do_not_share_calibration_arrays(repo_root):
     from tritool.data.sources import open_source
 

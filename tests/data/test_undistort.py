@@ -130,3 +130,110 @@ def test_depth_resize_picks_the_pixel_under_each_output_centre():
     expect = np.zeros((16, 21), np.float32)
     expect[10, 14] = np.float32(1234) * np.float32(0.01)
     np.testing.assert_array_equal(d.numpy(), expect)
+
+
+# ------------------------------------------------------------------------------------------ f-theta
+
+# A 120° lens at 96x54: the research notes' 1920x1080 polynomial scaled by 1/20 (r(58°) = 48 px).
+FT_FW = [0.0, 50.0, -0.75, -2.25, 0.2]
+FT_HW = (54, 96)
+FT_C = (47.25, 26.75)  # off-centre on purpose
+
+
+def _ftheta_camera(img, depth=None, fmt="png") -> CameraImage:
+    from tritool.data.images import encode_jpeg
+    from tritool.geometry.camera import ftheta_fit_backward, ftheta_pinhole_K
+
+    h, w = img.shape[:2]
+    K = ftheta_pinhole_K(*FT_C, FT_FW, w, h)
+    D = np.concatenate([FT_FW, ftheta_fit_backward(FT_FW, np.radians(80))])
+    data = encode_png(img) if fmt == "png" else encode_jpeg(img, 98)
+    return CameraImage(name="C", timestamp_ns=0, image_bytes=data, image_format=fmt, width=w, height=h, K=K,
+                       T_ego_cam=np.eye(4), distortion_model="ftheta", distortion=D,
+                       depth_bytes=None if depth is None else encode_png(depth), depth_scale=0.01)
+
+
+def _pattern(x, y):
+    """A smooth colour of the ray direction (x/z, y/z): what a pinhole sees of it is known everywhere."""
+    return np.stack([0.5 + 0.4 * np.sin(2.0 * x + 0.3) * np.cos(3.0 * y), 0.5 + 0.4 * np.cos(1.5 * x - 2.5 * y),
+                     0.5 + 0.4 * np.sin(2.5 * y + 1.0)], -1)
+
+
+def _ftheta_render(hw):
+    """The f-theta image of _pattern: each stored pixel's ray through the exact inverse of the forward
+    polynomial (not the backward fit), so only the remap's interpolation stands between it and the pinhole."""
+    from tritool.geometry.camera import ftheta_angle_at_radius, pixel_grid
+
+    uv = pixel_grid(*hw)
+    du, dv = uv[..., 0] - FT_C[0] * hw[1] / 96, uv[..., 1] - FT_C[1] * hw[0] / 54
+    r = np.hypot(du, dv)
+    theta = ftheta_angle_at_radius(np.asarray(FT_FW) * hw[1] / 96, r)
+    t = np.tan(theta) / np.maximum(r, 1e-12)
+    return (np.clip(_pattern(du * t, dv * t), 0, 1) * 255).round().astype(np.uint8)
+
+
+@pytest.mark.parametrize("hw", [None, (27, 48)])
+def test_ftheta_image_undistorts_to_what_its_pinhole_sees(hw):
+    """The f-theta image of a smooth pattern of ray directions, through load_view, equals the pattern seen by
+    the pinhole K it returns: 42 dB at the stored size, 50 dB at half (8-bit values, one bilinear lookup);
+    the image merely resized is 21 dB off."""
+    from tritool.geometry.camera import pixel_grid
+
+    img = _ftheta_render(FT_HW)
+    cam = _ftheta_camera(img)
+    out, K, _ = load_view(cam, hw)
+    out_hw = FT_HW if hw is None else hw
+    K = K.numpy().astype(np.float64)
+    np.testing.assert_allclose(K, resize_intrinsics(cam.K, FT_HW, out_hw), rtol=1e-6)
+    uv = pixel_grid(*out_hw)
+    expect = _pattern((uv[..., 0] - K[0, 2]) / K[0, 0], (uv[..., 1] - K[1, 2]) / K[1, 1])
+    got = _rgb(out)
+    assert got.min(axis=-1).min() > 0.05  # no black: every pinhole pixel lies inside the stored image
+    assert _psnr(got, expect) > 40
+    raw = cv2.resize(img, (out_hw[1], out_hw[0]), interpolation=cv2.INTER_AREA) / 255.0
+    assert _psnr(raw, expect) < 25
+
+
+def test_ftheta_reduced_jpeg_decode_and_size_compose():
+    """1/4 JPEG decode of a 384x216 f-theta image, remapped to 54x96: the tables map from the decoded image's
+    pixels (the stored K rescaled), so the result matches the pinhole's view as well as the stored-size path."""
+    from tritool.geometry.camera import ftheta_fit_backward, ftheta_pinhole_K, pixel_grid
+
+    big_hw = (216, 384)
+    img = _ftheta_render(big_hw)
+    cam = _ftheta_camera(img, fmt="jpeg")
+    fw = np.asarray(FT_FW) * 4
+    cam.K = ftheta_pinhole_K(FT_C[0] * 4, FT_C[1] * 4, fw, 384, 216)
+    cam.distortion = np.concatenate([fw, ftheta_fit_backward(fw, np.radians(80))])
+    out, K, _ = load_view(cam, (54, 96))
+    K = K.numpy().astype(np.float64)
+    uv = pixel_grid(54, 96)
+    expect = _pattern((uv[..., 0] - K[0, 2]) / K[0, 0], (uv[..., 1] - K[1, 2]) / K[1, 1])
+    assert _psnr(_rgb(out), expect) > 33
+
+
+def test_ftheta_depth_is_undistorted_with_its_image():
+    """A bright dot and a depth return at one stored pixel 40 px off-axis: after undistortion both sit where the
+    pinhole sees that pixel's ray (the exact inverse of the forward polynomial), within a pixel."""
+    from tritool.geometry.camera import ftheta_angle_at_radius
+
+    img = np.zeros(FT_HW + (3,), np.uint8)
+    depth = np.zeros(FT_HW, np.uint16)
+    u0, v0 = 86, 44
+    img[v0, u0] = 255
+    depth[v0, u0] = 700
+    cam = _ftheta_camera(img, depth)
+    du, dv = u0 - FT_C[0], v0 - FT_C[1]
+    r = np.hypot(du, dv)
+    t = np.tan(ftheta_angle_at_radius(FT_FW, r)) / r
+    expect = cam.K[:2, 2] + np.diag(cam.K)[:2] * (du * t, dv * t)
+    assert np.hypot(*(expect - (u0, v0))) > 5  # far from where it was
+    rgb, _, d = load_view(cam, None, with_depth=True)
+    g = rgb.numpy().sum(0)
+    vs, us = np.nonzero(g > 0.05 * g.max())
+    wgt = g[vs, us]
+    assert np.hypot((us * wgt).sum() / wgt.sum() - expect[0], (vs * wgt).sum() / wgt.sum() - expect[1]) < 1.0
+    d = d.numpy()
+    vs, us = np.nonzero(d)
+    assert len(us) >= 1 and set(np.round(d[vs, us], 4)) == {7.0}
+    assert np.hypot(us.mean() - expect[0], vs.mean() - expect[1]) < 1.0

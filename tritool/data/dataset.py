@@ -5,9 +5,10 @@ The data path, once for fit, eval-recon and export-tokens (`frame_inputs`):
 1. decode each JPEG straight at the smallest libjpeg-turbo DCT scale (1/2, 1/4, 1/8) that is still at
    least the largest size needed (`images.jpeg_reduction`); PNG / raw images decode at their stored size;
 2. INTER_AREA to each requested size (bilinear up to 1.6x and when upsampling), K rescaled by the pixel-centre rule
-   (SPEC §1), which composes exactly across the reduced decode and the resize; a distorted image instead
-   goes from the decoded image straight to each size through remap tables computed once per
-   (calibration, size) and cached (`load_views`), its depth labels through the same undistortion (nearest);
+   (SPEC §1), which composes exactly across the reduced decode and the resize; a distorted image (plumb_bob,
+   equidistant, or f-theta, to the pinhole its K names) instead goes from the decoded image straight to
+   each size through remap tables computed once per (calibration, size) and cached (`load_views`), its
+   depth labels through the same undistortion (nearest);
 3. express every camera in the frame's reference ego frame (motion compensation, SPEC §1):
    T_ref_cam = inv(T_world_ego_ref) @ T_world_ego_img @ T_ego_cam.
 
@@ -29,7 +30,8 @@ from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS, decode_depth, decode_rgb, jpeg_reduction
 from tritool.data.shards import ShardSet
 from tritool.errors import TritoolError
-from tritool.geometry.camera import resize_intrinsics, scale_intrinsics
+from tritool.geometry.camera import (FTHETA_COEFFS, ftheta_project, pixel_grid, resize_intrinsics,
+                                     scale_intrinsics)
 from tritool.geometry.se3 import invert_T
 
 # Remap tables kept per process: 7 cameras x a few sizes; one table set is ~6 bytes per output pixel
@@ -81,18 +83,42 @@ def parse_hw(text: str) -> tuple[int, int]:
 
 
 def _distortion(cam: CameraImage) -> tuple[str, tuple[float, ...]] | None:
-    """(model, coefficients) when the camera has a non-zero distortion, else None."""
+    """(model, coefficients) when the camera has a non-zero distortion, else None. For "ftheta":
+    (fx, fy, cx, cy of the stored K, fw_poly_0..4): the remap needs the forward polynomial and the stored
+    pixel frame it is in (`_ftheta_maps`)."""
     D = np.asarray(cam.distortion, dtype=np.float64).reshape(-1)
+    if cam.distortion_model == "ftheta":
+        K = np.asarray(cam.K, dtype=np.float64)
+        return "ftheta", (K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D[:FTHETA_COEFFS].tolist())
     if cam.distortion_model not in ("plumb_bob", "equidistant") or not np.any(D != 0):
         return None
     return cam.distortion_model, tuple(D[:4].tolist() if cam.distortion_model == "equidistant" else D.tolist())
+
+
+def _ftheta_maps(K_src: np.ndarray, D: tuple, K_new: np.ndarray, hw: tuple[int, int]):
+    """Float remap tables (map_x, map_y (H, W) float32) for an f-theta image: each output pixel's pinhole
+    ray (K_new) through the forward polynomial (`ftheta_project`, in the stored pixels of D's K), then into
+    the source image of K_src by the affine between the two Ks (the pixel-centre resize rule, which
+    scale_intrinsics applies to K: u_src = sx u + (cx_src - sx cx)). Rays past the lens's rising range
+    map outside the image (black)."""
+    fx0, fy0, cx0, cy0, *fw = D
+    sx, sy = K_src[0, 0] / fx0, K_src[1, 1] / fy0
+    uv = pixel_grid(*hw)
+    y = (uv[..., 1] - K_new[1, 2]) / K_new[1, 1]
+    x = (uv[..., 0] - K_new[0, 2] - K_new[0, 1] * y) / K_new[0, 0]
+    src, valid = ftheta_project(np.stack([x, y, np.ones_like(x)], -1), cx0, cy0, fw)
+    map_x = np.where(valid, sx * src[..., 0] + (K_src[0, 2] - sx * cx0), -1e4).astype(np.float32)
+    map_y = np.where(valid, sy * src[..., 1] + (K_src[1, 2] - sy * cy0), -1e4).astype(np.float32)
+    return map_x, map_y
 
 
 @functools.lru_cache(maxsize=UNDISTORT_CACHE_SIZE)
 def _maps(model: str, K_src: tuple, D: tuple, K_new: tuple, hw: tuple[int, int]):
     K_src, K_new = np.array(K_src).reshape(3, 3), np.array(K_new).reshape(3, 3)
     size = (hw[1], hw[0])
-    if model == "equidistant":
+    if model == "ftheta":
+        m1, m2 = cv2.convertMaps(*_ftheta_maps(K_src, D, K_new, hw), cv2.CV_16SC2)
+    elif model == "equidistant":
         m1, m2 = cv2.fisheye.initUndistortRectifyMap(K_src, np.array(D), np.eye(3), K_new, size, cv2.CV_16SC2)
     else:
         m1, m2 = cv2.initUndistortRectifyMap(K_src, np.array(D), np.eye(3), K_new, size, cv2.CV_16SC2)
@@ -103,8 +129,10 @@ def _maps(model: str, K_src: tuple, D: tuple, K_new: tuple, hw: tuple[int, int])
 def undistort_maps(model: str, D, K_src: np.ndarray, K_new: np.ndarray, hw: tuple[int, int]):
     """Remap tables (map1 (H, W, 2) int16, map2 (H, W) uint16: OpenCV's fixed-point CV_16SC2 pair, the
     format cv2.undistort builds internally) that take an image with distortion `D` (model "plumb_bob" or
-    "equidistant") and pinhole `K_src` to the undistorted (H, W) = hw image of pinhole K_new. Computed once
-    per (calibration, size) in each process (LRU of UNDISTORT_CACHE_SIZE)."""
+    "equidistant") and pinhole `K_src` to the undistorted (H, W) = hw image of pinhole K_new; for "ftheta",
+    D is `_distortion`'s (stored K's fx, fy, cx, cy, fw_poly_0..4) and K_src the stored K rescaled to the
+    source image's size. Computed once per (calibration, size) in each process (LRU of
+    UNDISTORT_CACHE_SIZE)."""
     return _maps(model, tuple(np.asarray(K_src, np.float64).reshape(-1).tolist()), tuple(D),
                  tuple(np.asarray(K_new, np.float64).reshape(-1).tolist()), (int(hw[0]), int(hw[1])))
 

@@ -9,8 +9,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Distortion models we keep (coefficients as the source gives them, OpenCV order).
-DISTORTION_MODELS = ("none", "plumb_bob", "equidistant")
+# Distortion models we keep (coefficients as the source gives them, OpenCV order; "ftheta": NVIDIA's
+# f-theta, the forward then the backward polynomial, FTHETA_COEFFS each, geometry/camera.py).
+DISTORTION_MODELS = ("none", "plumb_bob", "equidistant", "ftheta")
 
 
 @dataclass
@@ -19,7 +20,10 @@ class CameraImage:
 
     image_bytes: encoded exactly as in the source (JPEG/PNG passed through, never re-encoded);
         for raw sources `image_format` is e.g. "raw:rgb8" and the bytes are H*W*3 uint8.
-    K: (3, 3) for the stored image size. T_ego_cam: (4, 4) camera(OpenCV) -> ego.
+    K: (3, 3) for the stored image size, the pinhole the data path undistorts to; for "plumb_bob" and
+        "equidistant" also the camera's own K. For "ftheta" (distortion = fw_poly_0..4, bw_poly_0..4, in
+        stored pixels) K's principal point is the f-theta's and its focal lengths those of the pinhole
+        chosen at ingest (`geometry.camera.ftheta_pinhole_K`). T_ego_cam: (4, 4) camera(OpenCV) -> ego.
     T_world_ego: (4, 4) ego pose at this image's own timestamp, or None when the source lacks it.
     depth_bytes: optional 16-bit PNG of camera-z depth, `depth_scale` metres per unit (0 = no return).
     """

@@ -9,6 +9,7 @@ import numpy as np
 from tritool.data.frame import DISTORTION_MODELS, Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS, check_encoded, decode_rgb
 from tritool.errors import TritoolError
+from tritool.geometry.camera import FTHETA_COEFFS, ftheta_max_angle
 from tritool.geometry.se3 import rotation_error
 
 
@@ -41,6 +42,18 @@ def pose_problems(poses: list, whats: list[str]) -> list[str | None]:
         elif last[j] > 1e-8:
             out[i] = f"{whats[i]} last row is {A[j, 3].tolist()}, expected [0, 0, 0, 1]"
     return out
+
+
+def ftheta_problems(D: list[float]) -> list[str]:
+    """An f-theta distortion vector's problems: FTHETA_COEFFS forward then as many backward coefficients,
+    a forward polynomial that rises from the axis."""
+    if len(D) != 2 * FTHETA_COEFFS:
+        return [f"ftheta distortion has {len(D)} coefficients, expected {2 * FTHETA_COEFFS} (fw_poly_0..4, bw_poly_0..4)"]
+    try:
+        ftheta_max_angle(D[:FTHETA_COEFFS])
+    except ValueError as e:
+        return [f"ftheta {e}"]
+    return []
 
 
 def frame_problems(frame: Frame, full_decode: bool = False,
@@ -78,8 +91,11 @@ def frame_problems(frame: Frame, full_decode: bool = False,
             out.append(f"{where} has size {c.width}x{c.height}")
         if c.distortion_model not in DISTORTION_MODELS:
             out.append(f"{where} unknown distortion model {c.distortion_model!r}")
-        if not all(map(math.isfinite, np.asarray(c.distortion, dtype=np.float64).reshape(-1).tolist())):
+        D = np.asarray(c.distortion, dtype=np.float64).reshape(-1).tolist()
+        if not all(map(math.isfinite, D)):
             out.append(f"{where} distortion has NaN/inf")
+        elif c.distortion_model == "ftheta":
+            out.extend(f"{where} {p}" for p in ftheta_problems(D))
         try:
             if full_decode:
                 if not c.image_format.startswith("raw:"):  # the header's size first: never decode a bomb
