@@ -14,8 +14,8 @@ decoded frame against it again (a stream may change size mid-way); the frame cou
 (`max_frames`) while demuxing; FFmpeg's errors (garbage, truncated files: `av.error.InvalidDataError`) and a
 file that ends before its requested frames become one-line `TritoolError`s naming the file.
 
-Writing (`write_mp4`): H.264 (libx264, inside PyAV's wheel) in an MP4 with a microsecond time base, for the
-synthetic fixtures and benchmarks. Verified write/seek behaviour: notes/i24-research.md c.2, c.3
+Writing (`write_mp4`): H.264 (libx264, inside PyAV's wheel) in an MP4, for the synthetic fixtures and
+benchmarks. Verified write/seek behaviour: notes/i24-research.md c.2, c.3
 (PyAV 18.1.1; `seek(offset, stream=s)` takes `offset` in that stream's time base).
 """
 
@@ -54,7 +54,7 @@ class VideoFrames:
                  max_frames: int = DEFAULT_MAX_FRAMES, threads: int = 0):
         import av
 
-        self.where = where or str(file)
+        self.where = where or str(getattr(file, "name", file))
         self.max_pixels = max_pixels
         self.decoded = 0
         try:
@@ -145,9 +145,10 @@ class VideoFrames:
         self._check_size(frame.width, frame.height, f"decoded frame {self.decoded - 1}")
         return frame
 
-    def frames(self, indices: Iterable[int], format: str = "rgb24") -> Iterator[tuple[int, np.ndarray]]:
+    def frames(self, indices: Iterable[int], format: str | None = "rgb24") -> Iterator[tuple[int, np.ndarray]]:
         """(index, image (H, W, 3) uint8 in `format`, rgb24 or bgr24) for each of `indices` (ascending, no
-        repeats), decoded forward, seeking past gaps that hold a keyframe (class docstring)."""
+        repeats), decoded forward, seeking past gaps that hold a keyframe (class docstring). format None:
+        the decoded av.VideoFrame itself (its conversion can then run on another thread)."""
         keys = np.flatnonzero(self.keyframe)
         last = -1
         for want in indices:
@@ -174,7 +175,7 @@ class VideoFrames:
             if self._position != want:
                 raise TritoolError(f"frame {want} did not decode (the decoder returned frame {self._position} "
                                    "in its place)", self.where)
-            yield want, frame.to_ndarray(format=format)
+            yield want, frame if format is None else frame.to_ndarray(format=format)
 
     def close(self) -> None:
         self._decoder = None
@@ -187,15 +188,15 @@ class VideoFrames:
         self.close()
 
 
-def write_mp4(path: str | Path, frames_rgb: Iterable[np.ndarray], pts_us: Iterable[int], fps: float = 30.0,
-              crf: int = 18, gop: int = 30, bframes: int = 0, preset: str = "veryfast") -> None:
-    """(H, W, 3) uint8 RGB frames (H, W even) -> H.264 yuv420p MP4 at `path`, frame k at pts_us[k]
-    microseconds (a 1/1e6 stream time base), a keyframe every `gop` frames and only there, moov at the front
-    (+faststart).
-    crf 0 is lossless in luma (chroma still 4:2:0)."""
+def write_mp4(path: str | Path, frames_rgb: Iterable[np.ndarray], pts: Iterable[int], fps: float = 30.0,
+              crf: int = 18, gop: int = 30, bframes: int = 0, preset: str = "veryfast",
+              time_base: fractions.Fraction = MICROSECONDS) -> None:
+    """(H, W, 3) uint8 RGB frames (H, W even) -> H.264 yuv420p MP4 at `path`, frame k at pts[k] ticks of
+    `time_base` (default microseconds), a keyframe every `gop` frames and only there, moov at the front
+    (+faststart). crf 0 is lossless in luma (chroma still 4:2:0)."""
     import av
 
-    pts_iter = iter(pts_us)
+    pts_iter = iter(pts)
     with av.open(str(path), mode="w", options={"movflags": "+faststart"}) as out:
         stream = None
         for img in frames_rgb:
@@ -203,12 +204,12 @@ def write_mp4(path: str | Path, frames_rgb: Iterable[np.ndarray], pts_us: Iterab
             if stream is None:
                 stream = out.add_stream("libx264", rate=fractions.Fraction(fps).limit_denominator(1001))
                 stream.width, stream.height, stream.pix_fmt = img.shape[1], img.shape[0], "yuv420p"
-                stream.time_base = stream.codec_context.time_base = MICROSECONDS
+                stream.time_base = stream.codec_context.time_base = time_base
                 # scenecut=0: keyframes exactly every `gop` frames (x264 would add some at picture changes)
                 stream.options = {"crf": str(crf), "g": str(gop), "bf": str(bframes), "preset": preset,
                                   "x264-params": "scenecut=0"}
             frame = av.VideoFrame.from_ndarray(img, format="rgb24")
-            frame.pts, frame.time_base = int(next(pts_iter)), MICROSECONDS
+            frame.pts, frame.time_base = int(next(pts_iter)), time_base
             for pkt in stream.encode(frame):
                 out.mux(pkt)
         if stream is None:
