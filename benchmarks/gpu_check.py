@@ -118,7 +118,7 @@ def make_data(plan: Plan, work: Path, real: Path | None) -> tuple[Path, list[str
     """A nuScenes-layout source of plan.scenes x plan.frames frames; returns (source dir, scene names)."""
     src = work / "src"
     if real is None:
-        from tritool.data.synthetic import write_sample_data
+        from tritool.synthetic import write_sample_data
 
         scenes = [(f"gpu-{i:02d}", 1000 + i) for i in range(plan.scenes)]
         write_sample_data(src, n_frames=plan.frames, image_hw=plan.image_hw, scenes=scenes, workers=None)
@@ -132,7 +132,7 @@ def replicate_real(real: Path, work: Path, n_scenes: int, n_frames: int) -> Path
     from tritool.data.ingest import IngestOptions, ingest
     from tritool.data.shards import ShardSet
     from tritool.data.sources import open_source
-    from tritool.data.synthetic.nuscenes_writer import write_nuscenes
+    from tritool.synthetic.nuscenes_writer import write_nuscenes
 
     base = work / "real-base"
     ingest(open_source(real, "nuscenes"), base, IngestOptions(command="gpu_check"))

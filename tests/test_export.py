@@ -31,7 +31,7 @@ def synth(repo_root, tmp_path_factory):
 
 
 def test_export_continuous_and_trajectory_matches_generator(synth, tmp_path):
-    from tritool.data.synthetic.scene import make_scene
+    from tritool.synthetic.scene import make_scene
 
     shards, run = synth
     out = tmp_path / "tok"

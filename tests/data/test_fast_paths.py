@@ -274,7 +274,7 @@ def test_close_then_runs_in_the_writer_thread_after_the_last_shard(tmp_path):
 def test_nuscenes_pose_rows_hand_cases():
     """calibrated_sensor / ego_pose rows -> T (rotation w, x, y, z), and each bad row's message."""
     from tritool.data.sources.base import BadRecord
-    from tritool.data.sources.nuscenes import _pose
+    from tritool.data.sources.nuscenes.source import _pose
 
     s = 0.5 ** 0.5
     T = _pose({"translation": [1, 2, 3], "rotation": [s, 0, 0, s]}, "ego_pose.json")  # 90 deg yaw

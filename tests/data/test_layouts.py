@@ -6,8 +6,8 @@ import pytest
 from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
-from tritool.data.synthetic.generate import LAYOUT_COPY_SCENE, SAMPLE_FRAMES, WAYMO_IDS
-from tritool.data.sources.waymo_v1 import CAMERA_NAMES as WAYMO_NAMES
+from tritool.synthetic.generate import LAYOUT_COPY_SCENE, SAMPLE_FRAMES, WAYMO_IDS
+from tritool.data.sources.waymo.v1 import CAMERA_NAMES as WAYMO_NAMES
 
 WAYMO_TO_RIG = {WAYMO_NAMES.get(i, f"CAMERA_{i}"): name for name, i in WAYMO_IDS.items()}
 

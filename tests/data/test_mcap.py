@@ -12,8 +12,8 @@ from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
-from tritool.data.sources.mcap_source import McapSource, camera_names_for, pair_calibrations, raw_to_rgb8
-from tritool.data.synthetic.write_mcap import write_mcap
+from tritool.data.sources.mcap.source import McapSource, camera_names_for, pair_calibrations, raw_to_rgb8
+from tritool.synthetic.write_mcap import write_mcap
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM
 
 
@@ -267,7 +267,7 @@ def test_manifest_reports_every_unit_with_workers_and_after_resume(tmp_path):
 def test_calibration_reuse_key_ignores_only_the_stamp():
     """One validated calibration is reused while a camera's CameraCalibration repeats; any field that
     `_calibration` reads (frame id, size, model, K, D) makes a new key, the stamp does not."""
-    from tritool.data.sources.mcap_source import _calibration_key
+    from tritool.data.sources.mcap.source import _calibration_key
 
     base = {"timestamp": {"sec": 1, "nsec": 0}, "frame_id": "cam_front", "width": 640, "height": 480,
             "distortion_model": "plumb_bob", "K": [500.0, 0, 320, 0, 500, 240, 0, 0, 1], "D": [0.1, 0, 0, 0, 0]}
@@ -283,7 +283,7 @@ def test_stamp_fields_of_every_encoding():
 
     from google.protobuf.timestamp_pb2 import Timestamp
 
-    from tritool.data.sources.mcap_source import _stamp_ns
+    from tritool.data.sources.mcap.source import _stamp_ns
 
     assert _stamp_ns(Timestamp(seconds=1_700_000_000, nanos=250)) == 1_700_000_000_000_000_250
     assert _stamp_ns(SimpleNamespace(sec=3, nanosec=7)) == 3_000_000_007  # ROS 2 builtin_interfaces/Time

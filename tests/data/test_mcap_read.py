@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import CRCValidationError
 from mcap.writer import CompressionType, Writer
 
-from tritool.data.sources.mcap_read import chunk_messages, crc32, iter_indexed
+from tritool.data.sources.mcap.read import chunk_messages, crc32, iter_indexed
 
 
 def _log(messages, compression=CompressionType.ZSTD, chunk_size=256, enable_crcs=True) -> bytes:
@@ -125,7 +125,7 @@ def _read_linear(data: bytes, topics, ours: bool):
     """(messages, error type name or None) reading `data` in file order: iter_linear or the library's."""
     from mcap.reader import NonSeekingReader
 
-    from tritool.data.sources.mcap_read import iter_linear
+    from tritool.data.sources.mcap.read import iter_linear
 
     f = io.BytesIO(data)
     it = iter_linear(f, topics) if ours else NonSeekingReader(f, validate_crcs=True).iter_messages(

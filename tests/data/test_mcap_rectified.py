@@ -1,5 +1,5 @@
 """MCAP rectified camera topics: which pinhole (K + D, or P[:, :3] with no distortion) a camera gets, and
-that the choice is recorded in its extra_json (rule: tritool/data/sources/mcap_camera.py)."""
+that the choice is recorded in its extra_json (rule: tritool/data/sources/mcap/camera.py)."""
 
 import json
 
@@ -12,9 +12,9 @@ from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
-from tritool.data.sources.mcap_camera import topic_kind
-from tritool.data.sources.mcap_source import McapSource
-from tritool.data.synthetic.write_mcap import write_mcap
+from tritool.data.sources.mcap.camera import topic_kind
+from tritool.data.sources.mcap.source import McapSource
+from tritool.synthetic.write_mcap import write_mcap
 from tritool.geometry import camera
 from tritool.geometry.se3 import invert_T
 

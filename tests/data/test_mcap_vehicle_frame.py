@@ -1,6 +1,6 @@
 """MCAP vehicle frame: base_link when the TF tree has it, else the deepest common ancestor of the camera
 frames below the world-like frames, reported per unit in the manifest; --vehicle-frame overrides; no such
-frame -> one line naming --vehicle-frame (rule: tritool/data/sources/mcap_tf.py)."""
+frame -> one line naming --vehicle-frame (rule: tritool/data/sources/mcap/tf.py)."""
 
 import json
 
@@ -13,9 +13,9 @@ from tritool.cli.app import app
 from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
-from tritool.data.sources.mcap_tf import choose_vehicle_frame
-from tritool.data.sources.tf_tree import TfTree
-from tritool.data.synthetic.write_mcap import write_mcap
+from tritool.data.sources.mcap.tf import choose_vehicle_frame
+from tritool.data.sources.mcap.tf_tree import TfTree
+from tritool.synthetic.write_mcap import write_mcap
 from tritool.errors import TritoolError
 from tritool.geometry.se3 import make_T
 

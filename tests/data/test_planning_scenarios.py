@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from tritool.bench.policy_data import sample_ego_trajectory
-from tritool.data.synthetic import FRONT_CAMERAS, Road, camera_spec, render_camera
-from tritool.data.synthetic.planning import PlanningDataConfig, read_scenarios, write_planning_data
-from tritool.data.synthetic.scenarios import (EGO_FRONT_M, PLANNING_SCENARIOS, ProfileMover, anchor_frames,
+from tritool.synthetic import FRONT_CAMERAS, Road, camera_spec, render_camera
+from tritool.synthetic.planning import PlanningDataConfig, read_scenarios, write_planning_data
+from tritool.synthetic.scenarios import (EGO_FRONT_M, PLANNING_SCENARIOS, ProfileMover, anchor_frames,
                                               make_planning_scene, scenario_of)
 from tritool.errors import TritoolError
 from tritool.geometry.se3 import invert_T, yaw_of

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tritool.data.images import decode_depth, decode_rgb
-from tritool.data.synthetic import (
+from tritool.synthetic import (
     CAMERA_NAMES,
     FRONT_CAMERAS,
     REAR_CAMERAS,
@@ -309,7 +309,7 @@ def test_nuscenes_schema_matches_real_tables(small_scenes, tmp_path, shared_data
 
 
 def test_nuscenes_adapter_reads_the_written_set(small_scenes, tmp_path):
-    from tritool.data.sources.nuscenes import NuScenesSource
+    from tritool.data.sources.nuscenes.source import NuScenesSource
 
     write_nuscenes(small_scenes, tmp_path)
     src = NuScenesSource(tmp_path)

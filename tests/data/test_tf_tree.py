@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from tritool.data.sources.mcap_source import _transforms
-from tritool.data.sources.tf_tree import TfLookupError, TfTree
+from tritool.data.sources.mcap.source import _transforms
+from tritool.data.sources.mcap.tf_tree import TfLookupError, TfTree
 from tritool.geometry.camera import R_WAYMOCAM_CVCAM
 
 S = math.sqrt(0.5)

@@ -14,11 +14,11 @@ from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
-from tritool.data.sources.tfrecord import crc32c, crc32c_py, encode_record, iter_records, masked_crc32c, scan_records
-from tritool.data.sources.waymo_v1 import WaymoV1Source, message_classes, parse_frame
-from tritool.data.sources.waymo_v2 import WaymoV2Source, read_vehicle_poses
-from tritool.data.synthetic.write_waymo_v1 import write_waymo_v1_tfrecord
-from tritool.data.synthetic.write_waymo_v2 import write_waymo_v2
+from tritool.data.sources.waymo.tfrecord import crc32c, crc32c_py, encode_record, iter_records, masked_crc32c, scan_records
+from tritool.data.sources.waymo.v1 import WaymoV1Source, message_classes, parse_frame
+from tritool.data.sources.waymo.v2 import WaymoV2Source, read_vehicle_poses
+from tritool.synthetic.write_waymo_v1 import write_waymo_v1_tfrecord
+from tritool.synthetic.write_waymo_v2 import write_waymo_v2
 from tritool.geometry.se3 import rotation_error
 
 V1 = "waymo-v1-one-frame/pvps_data_one_frame.tfrecord"

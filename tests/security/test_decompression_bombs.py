@@ -131,7 +131,7 @@ CHILD = r"""
 import sys
 from mcap.exceptions import McapError
 from mcap.records import Chunk
-from tritool.data.sources.mcap_read import decompress_chunk
+from tritool.data.sources.mcap.read import decompress_chunk
 errors = []
 for name in sys.argv[1:]:
     compression, data = name.split(".")[-1], open(name, "rb").read()
@@ -180,7 +180,7 @@ def test_chunks_overlapping_in_time_count_together(tmp_path):
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
-    from tritool.data.sources.mcap_read import ChunkTooLarge, iter_indexed
+    from tritool.data.sources.mcap.read import ChunkTooLarge, iter_indexed
 
     path = tmp_path / "overlap.mcap"
     rng = np.random.default_rng(0)

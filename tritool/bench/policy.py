@@ -310,7 +310,7 @@ def evaluate_policy(model, data: Samples, kind: str, cfg: PolicyBenchConfig, tok
 
 def group_metrics(errors: dict, scenarios: list[str]) -> dict:
     """Per-anchor errors -> means per group (all, vision-dependent scenarios, each scenario)."""
-    from tritool.data.synthetic.scenarios import PLANNING_SCENARIOS, VISION_SCENARIOS
+    from tritool.synthetic.scenarios import PLANNING_SCENARIOS, VISION_SCENARIOS
 
     sc = np.asarray(scenarios)
     groups = {"all": np.ones(len(sc), bool), "vision": np.isin(sc, VISION_SCENARIOS)}
@@ -451,7 +451,7 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     from tritool.bench.policy_data import (encode_anchors, ensure_autoencoder, ensure_planning_data, ensure_shards,
                                            fingerprint)
     from tritool.bench.trajectory_tokens import TrajectoryTokenizer, displacement_errors
-    from tritool.data.synthetic.planning import PlanningDataConfig
+    from tritool.synthetic.planning import PlanningDataConfig
     from tritool.engine.config import get_fit_preset, override_fit
 
     for v in cfg.variants:

@@ -3,7 +3,7 @@
 Every stage writes into the work folder under a name that hashes everything it depends on, and reuses an
 earlier result only when that hash and the stored options match (never output made with other inputs):
 
-    WORK/planning-<h>/    tritool.data.synthetic.planning (nuScenes layout + scenarios.json)
+    WORK/planning-<h>/    tritool.synthetic.planning (nuScenes layout + scenarios.json)
     WORK/shards-<h>/      tritool ingest of it, held-out scenes in the val split
     WORK/ae-<h>/          tritool fit on the train split only (config.json lists train_scenes)
     WORK/tokens-<h>.pt    per anchor: the triplane, the 160 pooled patch tokens per image, trajectories
@@ -69,7 +69,7 @@ def patch_tokens(features: torch.Tensor, n_tokens: int = PATCH_TOKENS_PER_IMAGE)
 
 # ----------------------------------------------------------------------------------- stages
 def ensure_planning_data(work: Path, pcfg, workers: int | None, log: Callable[[str], None]) -> tuple[Path, dict]:
-    from tritool.data.synthetic.planning import read_scenarios, write_planning_data
+    from tritool.synthetic.planning import read_scenarios, write_planning_data
 
     d = work / f"planning-{fingerprint(pcfg.to_dict())}"
     if (d / "scenarios.json").is_file():

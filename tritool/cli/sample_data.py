@@ -30,7 +30,7 @@ def sample_data_cmd(
 
     with user_errors():
         if scenario == "sample":
-            from tritool.data.synthetic import write_sample_data
+            from tritool.synthetic import write_sample_data
 
             summary = write_sample_data(out, workers=workers)
             console.print(shown(summary if isinstance(summary, str) else f"wrote sample data to {out}: {summary}"),
@@ -39,8 +39,8 @@ def sample_data_cmd(
         if scenario != "planning":
             raise TritoolError(f"--scenario must be sample or planning, got {scenario!r}")
         from tritool.data.dataset import parse_hw
-        from tritool.data.synthetic import CAMERA_NAMES, FRONT_CAMERAS
-        from tritool.data.synthetic.planning import PlanningDataConfig, write_planning_data
+        from tritool.synthetic import CAMERA_NAMES, FRONT_CAMERAS
+        from tritool.synthetic.planning import PlanningDataConfig, write_planning_data
 
         if cams not in ("front", "all"):
             raise TritoolError(f"--cams must be front or all, got {cams!r}")

@@ -62,7 +62,7 @@ def _safe(name: str, where: str) -> str:
 
 README = """# Synthetic sample rig, nuScenes v1.0 layout
 
-Written by `tritool sample-data` (tritool.data.synthetic): procedural street scenes ray-cast into a
+Written by `tritool sample-data` (tritool.synthetic): procedural street scenes ray-cast into a
 7-camera rig (4 front-facing, 3 rear-facing), exact calibrations, ground-truth depth.
 
 - `{version}/*.json`: real nuScenes v1.0 table schema. `calibrated_sensor` is ego<-camera with rotation
@@ -108,7 +108,7 @@ def write_nuscenes(frames_by_scene: dict[str, list[Frame]], out_dir: str | Path,
         try:
             extra = json.loads(frames[0].cameras[0].extra_json or "{}").get("synthetic", {})
             if "seed" in extra:
-                desc = f"synthetic street scene (tritool.data.synthetic), seed {extra['seed']}"
+                desc = f"synthetic street scene (tritool.synthetic), seed {extra['seed']}"
             if "scenario" in extra:
                 desc += f", planning scenario {extra['scenario']}"
         except (ValueError, IndexError, AttributeError):

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from tritool.data.frame import CameraImage, Frame
-from tritool.data.sources.tfrecord import write_records
-from tritool.data.sources.waymo_v1 import CAMERA_IDS, ROLLING_SHUTTER, message_classes
+from tritool.data.sources.waymo.tfrecord import write_records
+from tritool.data.sources.waymo.v1 import CAMERA_IDS, ROLLING_SHUTTER, message_classes
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM
 from tritool.geometry.se3 import invert_T
 

@@ -21,8 +21,8 @@ import pyarrow.parquet as pq
 
 from tritool.atomic import atomic_path
 from tritool.data.frame import Frame
-from tritool.data.synthetic.write_waymo_v1 import camera_id_map, shutter_fields, waymo_extrinsic, waymo_intrinsic
-from tritool.data.sources.waymo_v1 import ROLLING_SHUTTER
+from tritool.synthetic.write_waymo_v1 import camera_id_map, shutter_fields, waymo_extrinsic, waymo_intrinsic
+from tritool.data.sources.waymo.v1 import ROLLING_SHUTTER
 
 _SHUTTER_IDS = {v: k for k, v in ROLLING_SHUTTER.items()}
 IMG = "[CameraImageComponent]"

@@ -11,23 +11,19 @@ from tritool.data.sources.base import BadRecord, Source, Unit
 from tritool.errors import TritoolError
 
 
-def _registry() -> dict[str, type[Source]]:
-    from tritool.data.sources import nuscenes
+# --format name -> (module, adapter class): adding a dataset is one folder under sources/ and one line here.
+FORMATS: dict[str, tuple[str, str]] = {
+    "nuscenes": ("tritool.data.sources.nuscenes", "NuScenesSource"),
+    "mcap": ("tritool.data.sources.mcap", "McapSource"),
+    "waymo-v1": ("tritool.data.sources.waymo", "WaymoV1Source"),
+    "waymo-v2": ("tritool.data.sources.waymo", "WaymoV2Source"),
+}
 
-    reg: dict[str, type[Source]] = {"nuscenes": nuscenes.NuScenesSource}
-    for modname, clsname, key in [
-        ("mcap_source", "McapSource", "mcap"),
-        ("waymo_v1", "WaymoV1Source", "waymo-v1"),
-        ("waymo_v2", "WaymoV2Source", "waymo-v2"),
-    ]:
-        try:
-            mod = __import__(f"tritool.data.sources.{modname}", fromlist=[clsname])
-        except ModuleNotFoundError as e:
-            if e.name and e.name.startswith("tritool.data.sources"):
-                continue  # adapter not written yet
-            raise
-        reg[key] = getattr(mod, clsname)
-    return reg
+
+def _registry() -> dict[str, type[Source]]:
+    import importlib
+
+    return {name: getattr(importlib.import_module(mod), cls) for name, (mod, cls) in FORMATS.items()}
 
 
 def format_names() -> list[str]:

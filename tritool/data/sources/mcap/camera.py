@@ -28,8 +28,8 @@ import numpy as np
 
 from tritool.data.frame import CameraImage
 from tritool.data.images import check_encoded
-from tritool.data.sources.mcap_messages import Calibration, ImageMsg
-from tritool.data.sources.mcap_pixels import compressed_format, raw_to_rgb8
+from tritool.data.sources.mcap.messages import Calibration, ImageMsg
+from tritool.data.sources.mcap.pixels import compressed_format, raw_to_rgb8
 from tritool.errors import TritoolError
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from tritool.data.sources.mcap_messages import ImageMsg
+from tritool.data.sources.mcap.messages import ImageMsg
 
 
 @dataclass

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from tritool.data.sources.tf_tree import transform_from_xyzw
+from tritool.data.sources.mcap.tf_tree import transform_from_xyzw
 
 IMAGE_SCHEMAS = {
     "foxglove.CompressedImage": ("foxglove", "compressed"),

@@ -84,14 +84,14 @@ import numpy as np
 from tritool.data.frame import Frame
 from tritool.data.sources.base import BadRecord, Source, Unit
 from tritool.data.sources.files import open_source_file
-from tritool.data.sources.mcap_read import DEFAULT_MAX_CHUNK_MB
-from tritool.data.sources.mcap_messages import calibration_key as _calibration_key  # noqa: F401 (tests)
-from tritool.data.sources.mcap_messages import decode_transforms as _transforms  # noqa: F401 (tests)
-from tritool.data.sources.mcap_messages import stamp_ns as _stamp_ns  # noqa: F401 (tests)
-from tritool.data.sources.mcap_pixels import raw_to_rgb8
-from tritool.data.sources.mcap_tf import WORLD_CANDIDATES
-from tritool.data.sources.mcap_topics import camera_names_for, pair_calibrations
-from tritool.data.sources.mcap_unit import UnitReader
+from tritool.data.sources.mcap.read import DEFAULT_MAX_CHUNK_MB
+from tritool.data.sources.mcap.messages import calibration_key as _calibration_key  # noqa: F401 (tests)
+from tritool.data.sources.mcap.messages import decode_transforms as _transforms  # noqa: F401 (tests)
+from tritool.data.sources.mcap.messages import stamp_ns as _stamp_ns  # noqa: F401 (tests)
+from tritool.data.sources.mcap.pixels import raw_to_rgb8
+from tritool.data.sources.mcap.tf import WORLD_CANDIDATES
+from tritool.data.sources.mcap.topics import camera_names_for, pair_calibrations
+from tritool.data.sources.mcap.unit import UnitReader
 from tritool.errors import TritoolError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"

@@ -16,7 +16,7 @@ T_world_ego is identity.
 
 from __future__ import annotations
 
-from tritool.data.sources.tf_tree import TfTree
+from tritool.data.sources.mcap.tf_tree import TfTree
 
 WORLD_CANDIDATES = ("map", "world", "odom")
 DEFAULT_VEHICLE_FRAME = "base_link"

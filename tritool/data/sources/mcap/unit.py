@@ -18,9 +18,9 @@ import numpy as np
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.sources.base import BadRecord, Unit
 from tritool.data.sources.files import open_source_file
-from tritool.data.sources.mcap_camera import Pinhole, camera_image, extra_json, pinhole_for
-from tritool.data.sources.mcap_grouping import Group, PendingFrames
-from tritool.data.sources.mcap_messages import (
+from tritool.data.sources.mcap.camera import Pinhole, camera_image, extra_json, pinhole_for
+from tritool.data.sources.mcap.grouping import Group, PendingFrames
+from tritool.data.sources.mcap.messages import (
     CALIB_SCHEMAS,
     IMAGE_SCHEMAS,
     ROS1_NAMES,
@@ -34,16 +34,16 @@ from tritool.data.sources.mcap_messages import (
     decode_transforms,
     json_message,
 )
-from tritool.data.sources.mcap_read import ChunkTooLarge, iter_indexed, iter_linear
-from tritool.data.sources.mcap_tf import WORLD_CANDIDATES, auto_world, choose_vehicle_frame, needed_chains
-from tritool.data.sources.mcap_topics import camera_names_for, is_depth_topic, pair_calibrations
-from tritool.data.sources.tf_tree import TfLookupError, TfTree
+from tritool.data.sources.mcap.read import ChunkTooLarge, iter_indexed, iter_linear
+from tritool.data.sources.mcap.tf import WORLD_CANDIDATES, auto_world, choose_vehicle_frame, needed_chains
+from tritool.data.sources.mcap.topics import camera_names_for, is_depth_topic, pair_calibrations
+from tritool.data.sources.mcap.tf_tree import TfLookupError, TfTree
 from tritool.errors import TritoolError
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM
 from tritool.geometry.se3 import make_T
 
 if TYPE_CHECKING:
-    from tritool.data.sources.mcap_source import McapSource
+    from tritool.data.sources.mcap.source import McapSource
 
 
 @dataclass

@@ -37,7 +37,7 @@ import numpy as np
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import sniff_format
 from tritool.data.sources.base import BadRecord, Source, Unit
-from tritool.data.sources.tfrecord import scan_records
+from tritool.data.sources.waymo.tfrecord import scan_records
 from tritool.errors import TritoolError
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM, make_K
 

@@ -34,7 +34,7 @@ from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import sniff_format
 from tritool.data.sources.base import BadRecord, Source, Unit
 from tritool.data.sources.files import check_source_file
-from tritool.data.sources.waymo_v1 import CAMERA_IDS, calibration_extra, camera_name, parse_cameras, seconds_to_ns_us
+from tritool.data.sources.waymo.v1 import CAMERA_IDS, calibration_extra, camera_name, parse_cameras, seconds_to_ns_us
 from tritool.errors import TritoolError
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM, make_K
 
