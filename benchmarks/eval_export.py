@@ -70,7 +70,7 @@ def main(argv=None) -> dict:
 
     with tempfile.TemporaryDirectory() as t:
         tmp = Path(t)
-        ingest(open_source(ROOT / "sample_data" / "nuscenes", "nuscenes", scenes=["synth-0000"]), tmp / "s",
+        ingest(open_source(ROOT / "sample_data" / "nuscenes", "nuscenes", dict(scenes=["synth-0000"])), tmp / "s",
                IngestOptions(command="bench"))
         fcfg = get_fit_preset(a.preset)
         (tmp / "run").mkdir()

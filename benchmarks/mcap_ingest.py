@@ -60,7 +60,7 @@ else:
 raw_s = time.perf_counter() - t
 rss_after_raw = rss_mb()
 t = time.perf_counter()
-src = open_source(path, fmt, **({{"lookahead_s": {lookahead}}} if fmt == "mcap" else {{}}))
+src = open_source(path, fmt, {{"lookahead_s": {lookahead}}} if fmt == "mcap" else None)
 m = ingest(src, out, IngestOptions(command="bench"))
 ingest_s = time.perf_counter() - t
 st = m["source"].get("units", {{}}).get(path.name, {{}})

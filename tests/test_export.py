@@ -24,7 +24,7 @@ runner = CliRunner()
 def synth(repo_root, tmp_path_factory):
     """The bundled synthetic scene synth-0000 (known ego motion) and a tiny run trained on it."""
     shards = tmp_path_factory.mktemp("sshards")
-    ingest(open_source(repo_root / "sample_data" / "nuscenes", "nuscenes", scenes=["synth-0000", "synth-0001"]),
+    ingest(open_source(repo_root / "sample_data" / "nuscenes", "nuscenes", dict(scenes=["synth-0000", "synth-0001"])),
            shards, IngestOptions(val_scenes=["synth-0001"], command="t"))
     run = train_tiny(shards, tmp_path_factory.mktemp("srun") / "r", steps=2, extra=["train.cams=\"2\""])
     return shards, run

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+
 import numpy as np
 
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import encode_jpeg
 from tritool.data.sources.base import Source, Unit
+from tritool.data.sources.options import SourceOptions, option
 from tritool.geometry import camera, se3
 
 R_FWD = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0.0]])  # OpenCV camera looking along ego +x
@@ -28,15 +32,21 @@ def make_frame(scene: str, index: int, hw=(16, 24), t0_ns: int = 1_700_000_000_0
                  T_world_ego=se3.make_T(np.eye(3), [index * 1.0, 0, 0]), cameras=cams)
 
 
+@dataclass(frozen=True)
+class FakeOptions(SourceOptions):
+    n: int = option(3, help="frames per scene")
+
+
 class FakeSource(Source):
-    """`scenes` -> n frames each; optionally raise `fail_with` after `fail_after` frames of `fail_scene`."""
+    """`scenes` -> n frames each; optionally raise `fail_with` after `fail_after` frames of `fail_scene`.
+    Fault injection is no option: it changes whether a run finishes, not what a finished unit holds (ingest's
+    fingerprint)."""
 
     format = "fake"
-    # Fault injection changes whether a run finishes, not what a finished unit holds (ingest's fingerprint).
-    selection_options = Source.selection_options + ("fail_scene", "fail_after", "fail_with")
+    Options = FakeOptions
 
     def __init__(self, scenes=("a", "b", "c"), n=3, fail_scene=None, fail_after=0, fail_with=KeyboardInterrupt):
-        super().__init__(path=__import__("pathlib").Path("."))
+        super().__init__(Path("."), FakeOptions(scenes=tuple(scenes), n=n))
         self.scenes, self.n = list(scenes), n
         self.fail_scene, self.fail_after, self.fail_with = fail_scene, fail_after, fail_with
         self.visited: list[str] = []

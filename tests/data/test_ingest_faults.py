@@ -25,7 +25,7 @@ def assert_clean(out):
 def fails(path, fmt, out, match, names=None, **opts):
     """Ingest must raise TritoolError (one line, naming `names` or the file, containing `match`)."""
     with pytest.raises(TritoolError) as ei:
-        ingest(open_source(path, fmt, **opts), out, IngestOptions(command="t"))
+        ingest(open_source(path, fmt, opts), out, IngestOptions(command="t"))
     msg = str(ei.value)
     assert "\n" not in msg
     assert str(names or path) in msg, msg
@@ -35,7 +35,7 @@ def fails(path, fmt, out, match, names=None, **opts):
 
 
 def skips(path, fmt, out, n_skipped, match, **opts):
-    m = ingest(open_source(path, fmt, **opts), out, IngestOptions(skip_bad=True, command="t"))
+    m = ingest(open_source(path, fmt, opts), out, IngestOptions(skip_bad=True, command="t"))
     assert len(m["skipped"]) == n_skipped, m["skipped"]
     assert any(match in s["reason"] for s in m["skipped"]), m["skipped"]
     return m

@@ -19,7 +19,7 @@ def layouts(repo_root, tmp_path_factory):
     for fmt, path, opts in (("nuscenes", sd / "nuscenes", {"scenes": [LAYOUT_COPY_SCENE]}),
                             ("mcap", sd / "mcap", {}), ("waymo-v2", sd / "waymo_v2", {})):
         d = tmp_path_factory.mktemp(fmt)
-        src = open_source(path, "auto", **opts)
+        src = open_source(path, "auto", opts)
         assert src.format == fmt  # --format auto detects each layout
         ingest(src, d, IngestOptions(command="t"))
         out[fmt] = list(ShardSet(d).iter_frames())

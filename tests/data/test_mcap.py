@@ -12,7 +12,7 @@ from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
-from tritool.data.sources.mcap.source import McapSource, camera_names_for, pair_calibrations, raw_to_rgb8
+from tritool.data.sources.mcap.source import McapOptions, McapSource, camera_names_for, pair_calibrations, raw_to_rgb8
 from tritool.synthetic.write_mcap import write_mcap
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM
 
@@ -71,7 +71,8 @@ def test_ingest_engine_and_shards(tmp_path, repo_root):
 def test_adapter_is_picklable_and_workers(tmp_path):
     for i in range(2):
         write_mcap(make_frames(2, scene=f"s{i}"), tmp_path / "in" / f"log{i}.mcap", "json")
-    src = McapSource(tmp_path / "in", sync_tolerance_ms=25, camera_map={"/FRONT/image": "F", "/SIDE_LEFT/image": "L"})
+    src = McapSource(tmp_path / "in", McapOptions(sync_tolerance_ms=25,
+                                                  camera_map={"/FRONT/image": "F", "/SIDE_LEFT/image": "L"}))
     clone = pickle.loads(pickle.dumps(src))
     assert clone.camera_map == src.camera_map and clone.sync_tolerance_ns == 25_000_000
     m = ingest(src, tmp_path / "out", IngestOptions(workers=2, command="test"))
@@ -81,9 +82,9 @@ def test_adapter_is_picklable_and_workers(tmp_path):
 
 def test_camera_map_selects_and_renames(tmp_path):
     path = write_mcap(make_frames(2), tmp_path / "a.mcap", "protobuf")
-    got, bad = read_all(McapSource(path, camera_map='{"/FRONT/image": "cam_f"}'))
+    got, bad = read_all(McapSource(path, McapOptions(camera_map='{"/FRONT/image": "cam_f"}')))
     assert bad == [] and [c.name for c in got[0].cameras] == ["cam_f"]
-    got, _ = read_all(McapSource(path, camera_map="/FRONT/image=f,/SIDE_LEFT/image=l"))
+    got, _ = read_all(McapSource(path, McapOptions(camera_map="/FRONT/image=f,/SIDE_LEFT/image=l")))
     assert [c.name for c in got[0].cameras] == ["f", "l"]
 
 
@@ -119,14 +120,14 @@ def test_grouping_tolerance_and_unpaired_images(tmp_path):
     assert st["incomplete_frames_dropped"] == 1
     assert st["cameras"]["FRONT"]["unpaired"] == 1 and st["cameras"]["FRONT_LEFT"]["unpaired"] == 0
     # images 4 ms / 8 ms after FRONT: a 3 ms tolerance pairs nothing -> one clear bad record
-    got, bad = read_all(McapSource(path, sync_tolerance_ms=3))
+    got, bad = read_all(McapSource(path, McapOptions(sync_tolerance_ms=3)))
     assert got == [] and len(bad) == 1 and "no complete multi-camera frame" in bad[0].reason
 
 
 def test_bounded_pending_window(tmp_path):
     frames = make_frames(30, w=16, h=16)
     path = write_mcap(frames, tmp_path / "a.mcap", "protobuf", chunk_size=4096)
-    src = McapSource(path, lookahead_s=0.15)
+    src = McapSource(path, McapOptions(lookahead_s=0.15))
     got, bad = read_all(src)
     assert len(got) == 30 and bad == []
     assert src.describe()["units"]["a.mcap"]["max_pending_images"] <= 3 * 4  # ~2-3 frames, not 30
@@ -141,17 +142,17 @@ def test_no_world_frame_gives_identity_and_a_note(tmp_path):
     np.testing.assert_allclose(got[0].T_world_ego, np.eye(4))
     assert all(c.T_world_ego is None for c in got[0].cameras)
     assert any("identity" in n for n in src.describe()["units"]["a.mcap"]["notes"])
-    got, _ = read_all(McapSource(path, world_frame="gnss_origin"))  # named explicitly: used
+    got, _ = read_all(McapSource(path, McapOptions(world_frame="gnss_origin")))  # named explicitly: used
     np.testing.assert_allclose(got[0].T_world_ego, frames[0].T_world_ego, atol=1e-9)
 
 
 def test_vehicle_frame_option_and_flu_camera_axes(tmp_path):
     frames = make_frames(2)
     path = write_mcap(frames, tmp_path / "a.mcap", "protobuf", vehicle_frame="ego", camera_frame_suffix="_link")
-    got, bad = read_all(McapSource(path, vehicle_frame="base_link"))  # named, but not in this tree
+    got, bad = read_all(McapSource(path, McapOptions(vehicle_frame="base_link")))  # named, but not in this tree
     assert got == [] and len(bad) == 3 and all("not connected" in b.reason for b in bad)
     assert all("--vehicle-frame" in b.reason for b in bad)
-    got, bad = read_all(McapSource(path, vehicle_frame="ego", camera_axes="flu"))
+    got, bad = read_all(McapSource(path, McapOptions(vehicle_frame="ego", camera_axes="flu")))
     assert bad == []
     np.testing.assert_allclose(got[0].cameras[0].T_ego_cam, frames[0].cameras[0].T_ego_cam @ T_WAYMOCAM_CVCAM,
                                atol=1e-9)
@@ -240,15 +241,15 @@ def test_cli_style_options(tmp_path):
     """The options `tritool ingest` passes: cameras, scenes, camera_map (dict), vehicle_frame, tolerance_ms."""
     write_mcap(make_frames(2, scene="x"), tmp_path / "in" / "a.mcap", "protobuf")
     write_mcap(make_frames(2, scene="y"), tmp_path / "in" / "b.mcap", "protobuf")
-    src = open_source(tmp_path / "in", "mcap", cameras=["FRONT", "SIDE_LEFT"], scenes=["b"], tolerance_ms=9.0,
-                      vehicle_frame="base_link")
+    src = open_source(tmp_path / "in", "mcap", dict(cameras=["FRONT", "SIDE_LEFT"], scenes=["b"],
+                                                    sync_tolerance_ms=9.0, vehicle_frame="base_link"))
     assert [u.id for u in src.units()] == ["b.mcap"] and src.sync_tolerance_ns == 9_000_000
     got, bad = read_all(src)
     assert bad == [] and [c.name for c in got[0].cameras] == ["FRONT", "SIDE_LEFT"]
-    got, bad = read_all(McapSource(tmp_path / "in", cameras="FRONT,NOPE"))
+    got, bad = read_all(McapSource(tmp_path / "in", McapOptions(cameras="FRONT,NOPE")))
     assert len(bad) == 1 and "NOPE" in bad[0].reason
     with pytest.raises(Exception, match="unknown scene"):
-        McapSource(tmp_path / "in", scenes="zzz").units()
+        McapSource(tmp_path / "in", McapOptions(scenes="zzz")).units()
 
 
 def test_manifest_reports_every_unit_with_workers_and_after_resume(tmp_path):

@@ -1,4 +1,4 @@
-"""mcap_read.iter_indexed against the mcap library's SeekingReader.iter_messages on the same files: same
+"""mcap/read.py iter_indexed against the mcap library's SeekingReader.iter_messages on the same files: same
 messages, same order (log time, then chunk offset, then position), and its own checks of chunk framing."""
 
 import io

@@ -13,7 +13,7 @@ from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
 from tritool.data.sources.mcap.camera import topic_kind
-from tritool.data.sources.mcap.source import McapSource
+from tritool.data.sources.mcap.source import McapOptions, McapSource
 from tritool.synthetic.write_mcap import write_mcap
 from tritool.geometry import camera
 from tritool.geometry.se3 import invert_T
@@ -23,7 +23,7 @@ P = {name: np.array([[16.0 + j, 0, 15.0, 0], [0, 17.0 + j, 11.5, 0], [0, 0, 1, 0
 
 
 def read(path, **kw):
-    src = McapSource(path, **kw)
+    src = McapSource(path, McapOptions(**kw))
     out = list(src.frames(src.units()[0]))
     return [o for o in out if isinstance(o, Frame)], [o for o in out if isinstance(o, BadRecord)]
 

@@ -83,7 +83,7 @@ class _MovingSource(Source):
     format = "fake"
 
     def __init__(self):
-        super().__init__(path=__import__("pathlib").Path("."))
+        super().__init__(__import__("pathlib").Path("."))
 
     def units(self):
         return [Unit(id="s", scenes=("s",))]

@@ -54,7 +54,7 @@ def test_sweeps_on_the_synthetic_sample_with_another_anchor(repo_root):
     ego_pose row at the frame timestamp, exactly."""
     root = repo_root / "sample_data" / "nuscenes"
     poses = _poses_by_ts(root / "v1.0-synthetic")
-    src = open_source(root, "nuscenes", sweeps=True, anchor_camera="CAM_FRONT_WIDE")
+    src = open_source(root, "nuscenes", dict(sweeps=True, anchor_camera="CAM_FRONT_WIDE"))
     unit = src.units()[0]
     frames = list(src.frames(unit))
     assert len(frames) == 8

@@ -15,8 +15,8 @@ from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
 from tritool.data.sources.waymo.tfrecord import crc32c, crc32c_py, encode_record, iter_records, masked_crc32c, scan_records
-from tritool.data.sources.waymo.v1 import WaymoV1Source, message_classes, parse_frame
-from tritool.data.sources.waymo.v2 import WaymoV2Source, read_vehicle_poses
+from tritool.data.sources.waymo.v1 import WaymoV1Options, WaymoV1Source, message_classes, parse_frame
+from tritool.data.sources.waymo.v2 import WaymoV2Options, WaymoV2Source, read_vehicle_poses
 from tritool.synthetic.write_waymo_v1 import write_waymo_v1_tfrecord
 from tritool.synthetic.write_waymo_v2 import write_waymo_v2
 from tritool.geometry.se3 import rotation_error
@@ -169,7 +169,7 @@ def test_v1_round_trip(tmp_path):
     extra = json.loads(got[0].cameras[0].extra_json)
     assert extra["rolling_shutter_direction"] == "TOP_TO_BOTTOM" and extra["shutter"] == 0.004
     assert pickle.loads(pickle.dumps(src)).camera_filter is None
-    got, _ = read_all(WaymoV1Source(path, cameras="FRONT,SIDE_LEFT"))
+    got, _ = read_all(WaymoV1Source(path, WaymoV1Options(cameras="FRONT,SIDE_LEFT")))
     assert [c.name for c in got[0].cameras] == ["FRONT", "SIDE_LEFT"]
 
 
@@ -244,11 +244,11 @@ def test_v1_frame_message_classes_are_proto2_with_presence():
 def test_scene_filters(tmp_path):
     write_waymo_v1_tfrecord(make_frames(1, scene="seg1"), tmp_path / "v1" / "segment-seg1_with_camera_labels.tfrecord")
     write_waymo_v1_tfrecord(make_frames(1, scene="seg2"), tmp_path / "v1" / "segment-seg2_with_camera_labels.tfrecord")
-    assert [u.id for u in open_source(tmp_path / "v1", "auto", scenes=["seg2"]).units()] == [
+    assert [u.id for u in open_source(tmp_path / "v1", "auto", dict(scenes=["seg2"])).units()] == [
         "segment-seg2_with_camera_labels.tfrecord"]
     with pytest.raises(Exception, match="seg9"):
-        WaymoV1Source(tmp_path / "v1", scenes="seg9").units()
+        WaymoV1Source(tmp_path / "v1", WaymoV1Options(scenes="seg9")).units()
     write_waymo_v2(make_frames(1, scene="s1"), tmp_path / "v2")
     write_waymo_v2(make_frames(1, scene="s2"), tmp_path / "v2")
-    assert [u.id for u in WaymoV2Source(tmp_path / "v2", scenes=["s2"]).units()] == ["s2"]
+    assert [u.id for u in WaymoV2Source(tmp_path / "v2", WaymoV2Options(scenes=["s2"])).units()] == ["s2"]
     assert [u.id for u in WaymoV2Source(tmp_path / "v2").units()] == ["s1", "s2"]

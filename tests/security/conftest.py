@@ -31,7 +31,7 @@ def hostile_run(tmp_path_factory):
 def sample_shards(repo_root, tmp_path_factory):
     """Two bundled synthetic nuScenes scenes ingested (synth-0001 held out). Tests copy before tampering."""
     shards = tmp_path_factory.mktemp("sec-shards") / "shards"
-    ingest(open_source(repo_root / "sample_data" / "nuscenes", "nuscenes", scenes=["synth-0000", "synth-0001"]),
+    ingest(open_source(repo_root / "sample_data" / "nuscenes", "nuscenes", dict(scenes=["synth-0000", "synth-0001"])),
            shards, IngestOptions(val_scenes=["synth-0001"], command="t"))
     return shards
 

@@ -12,7 +12,8 @@ from tritool.cli.common import console, progress, shown, split_list, user_errors
 
 def ingest_cmd(
     source: Path = typer.Argument(..., help="Source folder or file (nuScenes root, MCAP file/folder, Waymo folder)."),
-    format: str = typer.Option("auto", "--format", "-f", help="auto | nuscenes | mcap | waymo-v1 | waymo-v2"),
+    format: str = typer.Option("auto", "--format", "-f", help="auto | nuscenes | mcap | waymo-v1 | waymo-v2 "
+                               "(the registry: tritool.data.sources.FORMATS)"),
     out: Path = typer.Option(..., "--out", "-o", help="Shards directory to create or resume."),
     workers: int = typer.Option(1, help="Units (scenes/files) ingested in parallel processes."),
     part: str = typer.Option("1/1", help="K/N: ingest only the K-th of N disjoint slices (one per machine)."),
@@ -32,28 +33,33 @@ def ingest_cmd(
     max_chunk_mb: Optional[float] = typer.Option(None, help="MCAP: most decompressed chunk data held at once "
                                                  "(default 256 MB); larger chunks are refused."),
     max_image_pixels: int = typer.Option(64_000_000, help="Images (and depth PNGs) with more pixels are refused."),
+    source_option: Optional[list[str]] = typer.Option(
+        None, "--source-option", "-O", help="NAME=VALUE: any option of the format's options class (README: formats), "
+                                           "e.g. -O anchor_camera=CAM_FRONT_WIDE; repeat for several."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo units that --out holds from other inputs or "
                                    "options (default: refuse, naming the option that differs)."),
 ):
     """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
     from tritool.data.ingest import IngestOptions, ingest, parse_part
     from tritool.data.sources import open_source
+    from tritool.errors import TritoolError
 
     with user_errors():
-        options = {"scenes": split_list(scenes), "cameras": split_list(cameras)}
-        if sweeps:
-            options["sweeps"] = True
-        if version:
-            options["version"] = version
-        if camera_map:
-            options["camera_map"] = dict(kv.split("=", 1) for kv in split_list(camera_map))
-        if vehicle_frame:
-            options["vehicle_frame"] = vehicle_frame
-        if tolerance_ms is not None:
-            options["tolerance_ms"] = tolerance_ms
-        if max_chunk_mb is not None:
-            options["max_chunk_mb"] = max_chunk_mb
-        src = open_source(source, format, **{k: v for k, v in options.items() if v is not None})
+        # option name -> (value, the flag that gave it): only what the user gave; the format's options
+        # dataclass checks each and refuses a flag it does not have (open_source)
+        given = {name: (value, flag) for name, value, flag in [
+            ("scenes", split_list(scenes), "--scenes"), ("cameras", split_list(cameras), "--cameras"),
+            ("sweeps", sweeps or None, "--sweeps"), ("version", version, "--version"),
+            ("camera_map", camera_map, "--camera-map"), ("vehicle_frame", vehicle_frame, "--vehicle-frame"),
+            ("sync_tolerance_ms", tolerance_ms, "--tolerance-ms"), ("max_chunk_mb", max_chunk_mb, "--max-chunk-mb"),
+        ] if value is not None}
+        for kv in source_option or []:
+            name, sep, value = kv.partition("=")
+            if not sep or not name.strip():
+                raise TritoolError(f"--source-option must look like NAME=VALUE, got {kv!r}")
+            given[name.strip()] = (value, f"--source-option {name.strip()}")
+        src = open_source(source, format, {k: v for k, (v, _) in given.items()},
+                          given_as={k: flag for k, (_, flag) in given.items()})
         if format == "auto":
             console.print(shown("detected layout: ", (src.format, "bold"), f" ({source})"), soft_wrap=True)
         opts = IngestOptions(

@@ -80,14 +80,15 @@ class IngestOptions:
 
 def run_fingerprint(source: Source, opts: IngestOptions) -> dict:
     """What every unit's shards depend on besides its own files: the shard format, the source's format,
-    resolved path and options (Source.output_options), and the ingest options that change the shards.
+    resolved path and options (SourceOptions.fingerprint: all but the selection options), and the ingest options
+    that change the shards.
     Split options (--val-scenes, --val-fraction) only change the manifest, which every run rewrites; --part
     and --workers change which process writes a unit, not what it holds."""
     return {
         "format": f"{FORMAT_NAME}/{FORMAT_VERSION}",
         "source_format": source.format,
         "source": os.path.realpath(source.path),
-        "options": source.output_options(),
+        "options": source.options.fingerprint(),
         "skip_bad": bool(opts.skip_bad),
         "max_shard_bytes": int(opts.max_shard_bytes),
         "max_image_pixels": int(opts.max_image_pixels),

@@ -438,7 +438,8 @@ def _load_part(p: Path) -> dict | None:
     return rec
 
 
-# How each fingerprint entry is named in a refusal (the rest: `--<key with dashes>`).
+# How each fingerprint entry is named in a refusal (source options: their flag, sources.option_label; the
+# rest: `--<key with dashes>`).
 FINGERPRINT_LABELS = {
     "format": "shard format",
     "source_format": "--format",
@@ -461,9 +462,11 @@ def _flat(fp: dict) -> dict:
     return out
 
 
-def _label(key: str) -> str:
-    if key.startswith("options."):
-        key = key[len("options."):]
+def _label(key: str, source_format=None) -> str:
+    if key.startswith("options."):  # a field of that format's options dataclass: named as its CLI flag
+        from tritool.data.sources import option_label
+
+        return option_label(source_format, key[len("options."):])
     return FINGERPRINT_LABELS.get(key, "--" + key.replace("_", "-"))
 
 
@@ -484,7 +487,8 @@ def fingerprint_difference(recorded, wanted: dict, ignore: tuple[str, ...] = ())
             continue
         if key in ("inputs", "shared_inputs"):
             return f"its {_label(key)} changed since it was written"
-        return (f"it was made with {_label(key)} {_shown(old.get(key)) if key in old else '(not recorded)'}, "
+        label = _label(key, new.get("source_format"))
+        return (f"it was made with {label} {_shown(old.get(key)) if key in old else '(not recorded)'}, "
                 f"this run has {_shown(new.get(key)) if key in new else '(none)'}")
     return None
 

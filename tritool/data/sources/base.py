@@ -4,7 +4,8 @@ An adapter splits its input into independent `Unit`s (a scene, a log file) and y
 unit, already in tritool conventions (SPEC §1: ego x fwd/y left/z up, OpenCV cameras, T_ego_cam,
 T_world_ego, int64 ns). A record it cannot use but can step over is yielded as a `BadRecord`; the
 ingest engine fails on it, or counts and reports it under --skip-bad. Anything fatal raises TritoolError.
-Adapters must be picklable (ingest --workers sends them to other processes).
+Adapters must be picklable (ingest --workers sends them to other processes). Each has one options dataclass
+(`Options`, a SourceOptions: typed, frozen; options.py) that the CLI builds through `open_source`.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from pathlib import Path
 from typing import ClassVar, Iterator
 
 from tritool.data.frame import Frame
+from tritool.data.sources.options import SourceOptions
 
 
 @dataclass(frozen=True)
@@ -31,43 +33,18 @@ class BadRecord:
 
 
 class Source:
+    """Subclasses set `format` and `Options` (their options dataclass) and read `self.options`."""
+
     format: ClassVar[str] = "?"
-    # Options that only choose which units to read, not what a unit's shards hold: left out of
-    # output_options, so `--scenes a` then `--scenes a,b` into one --out resumes a.
-    selection_options: ClassVar[tuple[str, ...]] = ("scenes", "segments")
+    Options: ClassVar[type[SourceOptions]] = SourceOptions
 
-    def __new__(cls, *args, **kwargs):
-        self = super().__new__(cls)
-        self._opened_with = (args, kwargs)  # output_options() reads them (every adapter, whatever its __init__)
-        return self
-
-    def __init__(self, path: Path, **options):
+    def __init__(self, path: Path, options: SourceOptions | None = None):
+        if options is None:
+            options = self.Options()
+        elif type(options) is not self.Options:
+            raise TypeError(f"{type(self).__name__} takes {self.Options.__name__}, not {type(options).__name__}")
         self.path = Path(path)
         self.options = options
-
-    def output_options(self) -> dict:
-        """The options this source was opened with, defaults filled in (its __init__'s signature), less the
-        path and selection_options: what ingest's part-record fingerprint compares, so a rerun with other
-        options (e.g. --cameras) never reuses units made with the old ones. JSON-normalised."""
-        import inspect
-        import json
-
-        args, kwargs = getattr(self, "_opened_with", ((), {}))
-        sig = inspect.signature(type(self).__init__)
-        try:
-            bound = sig.bind(self, *args, **kwargs)
-        except TypeError:  # not how __init__ was called: keep what was given
-            return json.loads(json.dumps({"args": list(args), **kwargs}, sort_keys=True, default=str))
-        bound.apply_defaults()
-        out = {}
-        for name, value in bound.arguments.items():
-            kind = sig.parameters[name].kind
-            if kind is inspect.Parameter.VAR_KEYWORD:
-                out.update(value)
-            elif kind is not inspect.Parameter.VAR_POSITIONAL and name not in ("self", "path"):
-                out[name] = value
-        out = {k: v for k, v in out.items() if k not in self.selection_options}
-        return json.loads(json.dumps(out, sort_keys=True, default=str))
 
     def input_files(self, unit: Unit) -> list[str]:
         """The files reading `unit` depends on (ingest's fingerprint stats them): the unit's own files, or

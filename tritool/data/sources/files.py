@@ -53,3 +53,18 @@ def read_source_file(path: str | Path, what: str = "file") -> bytes:
     if len(data) != size:
         raise TritoolError(f"{what} shrank while it was read ({len(data)} of {size} bytes)", path)
     return data
+
+
+def read_json_file(path: str | Path, what: str = "JSON file"):
+    """The value of a JSON file read by read_source_file; one TritoolError naming the file when it cannot be
+    read, is not UTF-8 JSON, or nests deeper than Python's parser recurses (source metadata is shallow)."""
+    import json
+
+    try:
+        return json.loads(read_source_file(path, what))
+    except RecursionError:
+        raise TritoolError(f"{what}: JSON nested too deeply", path) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TritoolError(f"{what}: not valid JSON ({e})", path) from None
+    except OSError as e:
+        raise TritoolError(f"cannot read {what} ({e.strerror or e})", path) from None

@@ -1,7 +1,7 @@
 """One camera image of an MCAP frame: its image message paired with its calibration -> `CameraImage`.
 
 Compressed images (JPEG/PNG) pass through unchanged, sized by the calibration (or, without one, by the
-image header); raw images become `raw:rgb8` (mcap_pixels) and must match the calibration's size.
+image header); raw images become `raw:rgb8` (mcap/pixels.py) and must match the calibration's size.
 
 Which pinhole describes the stored image (`pinhole_for`; the choice is recorded in the camera's
 `extra_json` as `intrinsics` = "K+D" | "P" | "K" and `intrinsics_rule`):

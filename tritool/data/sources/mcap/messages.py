@@ -43,7 +43,7 @@ ROS1_NAMES = {"sensor_msgs/CompressedImage", "sensor_msgs/Image", "sensor_msgs/C
 
 
 def json_message(data) -> dict:
-    return json.loads(bytes(data))  # message data is a memoryview into its chunk (mcap_read)
+    return json.loads(bytes(data))  # message data is a memoryview into its chunk (mcap/read.py)
 
 
 def _get(obj, name: str, default=None):
@@ -176,7 +176,7 @@ def decode_calibration(obj, family: str) -> Calibration:
 def _optional_matrix(values, shape: tuple[int, int]) -> np.ndarray | None:
     """Row-major values -> a matrix of `shape`, or None when absent, of another size, not finite or all zero
     (P and R are optional: many drivers leave them empty or zero). Whether one is usable is decided where
-    it is used (mcap_camera)."""
+    it is used (mcap/camera.py)."""
     try:
         a = np.asarray(list(values or []), dtype=np.float64)
     except (TypeError, ValueError):
@@ -277,6 +277,6 @@ class Decoders:
             dec = ros2.decoder_for(channel.message_encoding, schema)
         if dec is None:
             return None
-        # The CDR reader wants bytes; message data is a memoryview into its chunk (mcap_read).
+        # The CDR reader wants bytes; message data is a memoryview into its chunk (mcap/read.py).
         return lambda data: dec(bytes(data))
 

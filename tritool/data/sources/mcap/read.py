@@ -44,7 +44,7 @@ _MESSAGE_HEAD = _MESSAGE.size  # 22 bytes before the data
 
 # Decompressed MCAP chunk data held at once (one chunk, or the chunks overlapping in time that the log-time
 # merge holds). Real writers make chunks of ~1-8 MB (a raw image message can make one larger); 256 MB
-# matches the image look-ahead budget (mcap_source max_pending_mb), so ingest stays within ~0.5 GB.
+# matches the image look-ahead budget (mcap/source.py max_pending_mb), so ingest stays within ~0.5 GB.
 DEFAULT_MAX_CHUNK_MB = 256
 DEFAULT_MAX_CHUNK_BYTES = DEFAULT_MAX_CHUNK_MB << 20
 # Bytes a chunk record may have beyond its decompressed size (record fields, a codec's framing of

@@ -1,7 +1,7 @@
 """MCAP logs (Foxglove protobuf / JSON schemas, ROS 2 CDR messages) -> multi-camera frames.
 
 Read with the `mcap` library's summary and records (indexed files: chunk by chunk in log-time order through
-`mcap_read.iter_indexed`, chunk CRCs checked; files without a summary: `mcap_read.iter_linear`) and its
+`read.iter_indexed`, chunk CRCs checked; files without a summary: `read.iter_linear`) and its
 decoders (`mcap_protobuf.decoder.DecoderFactory`, `mcap_ros2.decoder.DecoderFactory`; JSON via `json`).
 Only the camera, calibration and TF topics are decoded; every other topic is skipped undecoded.
 
@@ -32,7 +32,7 @@ Conventions (SPEC §1):
   * Rectified images: a topic with an `image_rect*` part, or (on a topic without `image_raw*`/`image_rect*`)
     a calibration whose D is zero and whose P[:, :3] differs from K, is stored with K = P[:, :3] and no
     distortion (and R, if not identity, applied to T_ego_cam); `image_raw*` topics and all others keep K
-    and D as given. Each camera's extra_json records which (`intrinsics`, `intrinsics_rule`; mcap_camera).
+    and D as given. Each camera's extra_json records which (`intrinsics`, `intrinsics_rule`; mcap/camera.py).
 
 Topic -> camera: every image topic is a camera (except topics with `depth` in their name, e.g.
 image_transport `compressedDepth`: listed as ignored unless named in camera_map), named after its topic
@@ -60,34 +60,29 @@ unit_report(unit) (and describe()["units"][<file>], for the units read in this p
 statistics: cameras and topics, images seen/used/unpaired/late, dropped frames, ignored topics, notes. The
 manifest's source.units lists them for every unit, from the part records.
 
-One unit per MCAP file; scene = file stem (or `scene=` for a single file). Options:
-  vehicle_frame=None (auto: base_link, else the cameras' common ancestor; mcap_tf), world_frame=None (auto), camera_map=None, calibration_topics=None,
-  static_tf_topics=None, camera_axes="opencv", sync_tolerance_ms=50, tf_tolerance_ms=50,
-  lookahead_s=1.0, tf_wait_s=2.0, max_pending_mb=256, scene=None, cameras=None (camera names to keep),
-  scenes=None (file stems to keep), tolerance_ms (alias of sync_tolerance_ms, the CLI's --tolerance-ms),
-  max_chunk_mb=256 (decompressed chunk data held at once; larger is refused: see mcap_read).
+One unit per MCAP file; scene = file stem (or `scene=` for a single file). Options: McapOptions (options.py:
+vehicle_frame, world_frame, camera_map, calibration_topics, static_tf_topics, camera_axes, sync_tolerance_ms
+(the CLI's --tolerance-ms), tf_tolerance_ms, lookahead_s, tf_wait_s, max_pending_mb, scene, cameras, scenes,
+max_chunk_mb: decompressed chunk data held at once; larger is refused, see read.py).
 
-Modules: mcap_messages (schemas, decoding), mcap_pixels (raw pixels), mcap_topics (topic -> camera,
-calibration pairing), mcap_tf (world frame, lookups a frame needs; tf_tree.py holds the tree),
-mcap_grouping (images -> frames), mcap_camera (image + calibration -> CameraImage), mcap_unit (the pass).
+Modules of this package: messages (schemas, decoding), pixels (raw pixels), topics (topic -> camera,
+calibration pairing), tf (world frame, lookups a frame needs; tf_tree.py holds the tree), grouping (images ->
+frames), camera (image + calibration -> CameraImage), unit (the pass), read (chunk reader), options.
 """
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from pathlib import Path
 from typing import Iterator
 
-import numpy as np
-
 from tritool.data.frame import Frame
 from tritool.data.sources.base import BadRecord, Source, Unit
 from tritool.data.sources.files import open_source_file
-from tritool.data.sources.mcap.read import DEFAULT_MAX_CHUNK_MB
 from tritool.data.sources.mcap.messages import calibration_key as _calibration_key  # noqa: F401 (tests)
 from tritool.data.sources.mcap.messages import decode_transforms as _transforms  # noqa: F401 (tests)
 from tritool.data.sources.mcap.messages import stamp_ns as _stamp_ns  # noqa: F401 (tests)
+from tritool.data.sources.mcap.options import McapOptions
 from tritool.data.sources.mcap.pixels import raw_to_rgb8
 from tritool.data.sources.mcap.tf import WORLD_CANDIDATES
 from tritool.data.sources.mcap.topics import camera_names_for, pair_calibrations
@@ -96,50 +91,7 @@ from tritool.errors import TritoolError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
-__all__ = ["McapSource", "camera_names_for", "pair_calibrations", "raw_to_rgb8"]
-
-
-# ------------------------------------------------------------------------------------------ options
-
-
-def _as_map(value, what: str) -> dict[str, str] | None:
-    """dict, JSON object text, or 'a=b,c=d' -> dict (CLI options arrive as text)."""
-    if value is None or value == "" or value == {}:
-        return None
-    if isinstance(value, dict):
-        return {str(k): str(v) for k, v in value.items()}
-    text = str(value).strip()
-    if text.startswith("{"):
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise TritoolError(f"{what}: not a JSON object ({e})") from None
-        return {str(k): str(v) for k, v in d.items()}
-    out = {}
-    for part in text.split(","):
-        if "=" not in part:
-            raise TritoolError(f"{what}: expected topic=name pairs separated by commas, got {part!r}")
-        k, v = part.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
-
-
-def _as_list(value) -> list[str]:
-    if not value:
-        return []
-    if isinstance(value, str):
-        return [s.strip() for s in value.split(",") if s.strip()]
-    return [str(v) for v in value]
-
-
-def _as_float(value, what: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TritoolError(f"{what} must be a number, got {value!r}") from None
-    if not np.isfinite(v) or v < 0:
-        raise TritoolError(f"{what} must be a finite number >= 0, got {value!r}")
-    return v
+__all__ = ["McapOptions", "McapSource", "camera_names_for", "pair_calibrations", "raw_to_rgb8"]
 
 
 # ------------------------------------------------------------------------------------- the source
@@ -148,33 +100,26 @@ def _as_float(value, what: str) -> float:
 class McapSource(Source):
     format = "mcap"
 
-    def __init__(self, path: Path, vehicle_frame: str | None = None, world_frame: str | None = None,
-                 camera_map: dict[str, str] | str | None = None, calibration_topics: dict[str, str] | str | None = None,
-                 static_tf_topics: list[str] | str | None = None, camera_axes: str = "opencv",
-                 sync_tolerance_ms: float = 50.0, tf_tolerance_ms: float = 50.0, lookahead_s: float = 1.0,
-                 tf_wait_s: float = 2.0, max_pending_mb: float = 256.0, scene: str | None = None,
-                 cameras: list[str] | str | None = None, scenes: list[str] | str | None = None,
-                 tolerance_ms: float | None = None, max_chunk_mb: float = DEFAULT_MAX_CHUNK_MB, **_):
-        super().__init__(path)
-        if tolerance_ms is not None:  # the CLI's --tolerance-ms
-            sync_tolerance_ms = tolerance_ms
-        self.camera_filter = _as_list(cameras) or None
-        self.scene_filter = _as_list(scenes) or None
-        self.vehicle_frame = str(vehicle_frame) if vehicle_frame else None  # None: chosen per unit (mcap_tf)
-        self.world_frame = str(world_frame) if world_frame else None
-        self.camera_map = _as_map(camera_map, "camera_map")
-        self.calibration_topics = _as_map(calibration_topics, "calibration_topics") or {}
-        self.static_tf_topics = _as_list(static_tf_topics)
-        if camera_axes not in ("opencv", "flu"):
-            raise TritoolError(f"camera_axes must be 'opencv' or 'flu', got {camera_axes!r}")
-        self.camera_axes = camera_axes
-        self.sync_tolerance_ns = int(_as_float(sync_tolerance_ms, "sync_tolerance_ms") * 1e6)
-        self.tf_tolerance_ns = int(_as_float(tf_tolerance_ms, "tf_tolerance_ms") * 1e6)
-        self.lookahead_ns = int(_as_float(lookahead_s, "lookahead_s") * 1e9)
-        self.tf_wait_ns = int(_as_float(tf_wait_s, "tf_wait_s") * 1e9)
-        self.max_pending_bytes = int(_as_float(max_pending_mb, "max_pending_mb") * 2**20)
-        self.max_chunk_bytes = int(_as_float(max_chunk_mb, "max_chunk_mb") * 2**20)
-        self.scene = scene
+    Options = McapOptions
+
+    def __init__(self, path: Path, options: McapOptions | None = None):
+        super().__init__(path, options)
+        o = self.options
+        self.camera_filter = list(o.cameras) if o.cameras else None
+        self.scene_filter = list(o.scenes) if o.scenes else None
+        self.vehicle_frame = o.vehicle_frame  # None: chosen per unit (mcap/tf.py)
+        self.world_frame = o.world_frame
+        self.camera_map = o.camera_map
+        self.calibration_topics = o.calibration_topics or {}
+        self.static_tf_topics = list(o.static_tf_topics or ())
+        self.camera_axes = o.camera_axes
+        self.sync_tolerance_ns = int(o.sync_tolerance_ms * 1e6)
+        self.tf_tolerance_ns = int(o.tf_tolerance_ms * 1e6)
+        self.lookahead_ns = int(o.lookahead_s * 1e9)
+        self.tf_wait_ns = int(o.tf_wait_s * 1e9)
+        self.max_pending_bytes = int(o.max_pending_mb * 2**20)
+        self.max_chunk_bytes = int(o.max_chunk_mb * 2**20)
+        self.scene = o.scene
         self._stats: dict[str, dict] = {}  # per unit, filled by frames() in this process
 
     @classmethod

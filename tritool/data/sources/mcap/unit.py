@@ -1,10 +1,10 @@
 """One MCAP file (a unit) read in one pass: channels, messages, the unit's rig, frames.
 
-Messages stream in log-time order (mcap_read); only the camera, calibration and TF topics are decoded
-(mcap_messages). Images wait in `PendingFrames` (mcap_grouping) until their frame is settled and its
+Messages stream in log-time order (mcap/read.py); only the camera, calibration and TF topics are decoded
+(mcap/messages.py). Images wait in `PendingFrames` (mcap/grouping.py) until their frame is settled and its
 transforms have arrived; the rig (the cameras of this unit's frames) is fixed at the first frame, and each
-frame is built from the TF tree (tf_tree, mcap_tf) and the cameras' calibrations (mcap_camera).
-The rules and options are documented in mcap_source.py.
+frame is built from the TF tree (tf_tree, mcap/tf.py) and the cameras' calibrations (mcap/camera.py).
+The rules and options are documented in mcap/source.py.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ class UnitReader:
         self.rig: list[str] | None = None  # image topics of the cameras in this unit's frames
         self.excluded: set[str] = set()
         self.world: str | None = None
-        # Given (--vehicle-frame), else chosen with the rig (mcap_tf.choose_vehicle_frame); rule: why, in words.
+        # Given (--vehicle-frame), else chosen with the rig (tf.choose_vehicle_frame); rule: why, in words.
         self.vehicle: str | None = src.vehicle_frame
         self.vehicle_rule = "given (--vehicle-frame / vehicle_frame=)" if src.vehicle_frame else ""
         self._vehicle_guess: tuple[tuple, str | None] | None = None

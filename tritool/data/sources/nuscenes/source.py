@@ -19,8 +19,8 @@ counts which rule each frame used (`frame_pose`). Each image keeps its own ego_p
 
 from __future__ import annotations
 
-import json
 from collections import Counter, defaultdict
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Iterator
 
@@ -29,7 +29,8 @@ import numpy as np
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import sniff_format
 from tritool.data.sources.base import BadRecord, Source, Unit
-from tritool.data.sources.files import read_source_file
+from tritool.data.sources.files import read_json_file, read_source_file
+from tritool.data.sources.options import SourceOptions, option
 from tritool.errors import TritoolError
 from tritool.geometry.se3 import T_from_quat_wxyz, interpolate_T
 
@@ -52,19 +53,33 @@ def find_version_dir(root: Path, version: str | None = None) -> Path:
     return found[0]
 
 
+@dataclass(frozen=True)
+class NuScenesOptions(SourceOptions):
+    version: str | None = option(None, cli="--version", help="version folder (default: the only one)")
+    sweeps: bool = option(False, cli="--sweeps", help="also use non-keyframe images (grouped by time)")
+    cameras: tuple[str, ...] | None = option(None, cli="--cameras", help="camera channels to keep (default all)")
+    sweep_tolerance_ms: float = option(50.0, help="sweeps: max distance of a camera's image from the anchor's")
+    anchor_camera: str = option("CAM_FRONT", help="the camera whose timestamps frame the sweeps")
+
+    def check(self) -> None:
+        if self.sweep_tolerance_ms < 0:
+            raise TritoolError(f"{self.label('sweep_tolerance_ms')} must be >= 0, got {self.sweep_tolerance_ms}")
+
+
 class NuScenesSource(Source):
     format = "nuscenes"
 
-    def __init__(self, path: Path, version: str | None = None, sweeps: bool = False,
-                 scenes: list[str] | None = None, cameras: list[str] | None = None,
-                 sweep_tolerance_ms: float = 50.0, anchor_camera: str = "CAM_FRONT", **_):
-        super().__init__(path)
-        self.version_dir = find_version_dir(self.path, version)
-        self.sweeps = sweeps
-        self.scene_filter = list(scenes) if scenes else None
-        self.camera_filter = list(cameras) if cameras else None
-        self.sweep_tolerance_ns = int(sweep_tolerance_ms * 1e6)
-        self.anchor_camera = anchor_camera
+    Options = NuScenesOptions
+
+    def __init__(self, path: Path, options: NuScenesOptions | None = None):
+        super().__init__(path, options)
+        o = self.options
+        self.version_dir = find_version_dir(self.path, o.version)
+        self.sweeps = o.sweeps
+        self.scene_filter = list(o.scenes) if o.scenes else None
+        self.camera_filter = list(o.cameras) if o.cameras else None
+        self.sweep_tolerance_ns = int(o.sweep_tolerance_ms * 1e6)
+        self.anchor_camera = o.anchor_camera
         self._t = None
         self._pose_counts: dict[str, Counter] = {}  # unit id -> how each frame's pose was found (this process)
 
@@ -377,16 +392,8 @@ class NuScenesSource(Source):
 
 
 def _read_json(path: Path):
-    """A JSON file's value; a TritoolError naming the file when it cannot be read, is not JSON or is nested
-    deeper than Python's parser recurses (a table is a flat list of records)."""
-    try:
-        return json.loads(read_source_file(path, "table"))
-    except RecursionError:
-        raise TritoolError("JSON nested too deeply (a nuScenes table is a flat list of records)", path) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise TritoolError(f"not valid JSON ({e})", path) from None
-    except OSError as e:
-        raise TritoolError(f"cannot read ({e.strerror or e})", path) from None
+    """A table's (or depth_info.json's) value: files.read_json_file, worded for a table."""
+    return read_json_file(path, "nuScenes table (a flat list of records)")
 
 
 def _pose(rec: dict, where: str) -> np.ndarray | BadRecord:

@@ -28,6 +28,7 @@ One unit per TFRecord file; scene = context.name.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Iterator
@@ -37,6 +38,7 @@ import numpy as np
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import sniff_format
 from tritool.data.sources.base import BadRecord, Source, Unit
+from tritool.data.sources.options import SourceOptions, option
 from tritool.data.sources.waymo.tfrecord import scan_records
 from tritool.errors import TritoolError
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM, make_K
@@ -126,30 +128,35 @@ def seconds_to_ns_us(t_s: float) -> int:
     return int(round(float(t_s) * 1e6)) * 1000
 
 
-def parse_cameras(value) -> list[str] | None:
-    """`cameras` option: list, or comma-separated string, of camera names (None = all)."""
-    if value is None or value == "" or value == []:
-        return None
-    names = [s.strip() for s in value.split(",")] if isinstance(value, str) else [str(s) for s in value]
-    return [n for n in names if n]
+@dataclass(frozen=True)
+class WaymoV1Options(SourceOptions):
+    """scenes: segment names (files whose name contains one are read)."""
+
+    cameras: tuple[str, ...] | None = option(None, cli="--cameras", help="camera names to keep (default all five)")
+    verify_crc: bool = option(True, help="check each record's CRC-32C")
+
+    def check(self) -> None:
+        check_camera_names(self.cameras)
+
+
+def check_camera_names(cameras: tuple[str, ...] | None) -> None:
+    """--cameras names Waymo cameras only."""
+    unknown = sorted(set(cameras or ()) - set(CAMERA_IDS))
+    if unknown:
+        raise TritoolError(f"unknown Waymo camera(s) {unknown}; names are {list(CAMERA_IDS)}")
 
 
 class WaymoV1Source(Source):
-    """Options: cameras (names to keep, default all five), scenes (segment names: files whose name contains
-    one are read), verify_crc (default True)."""
+    """Options: WaymoV1Options."""
 
     format = "waymo-v1"
+    Options = WaymoV1Options
 
-    def __init__(self, path: Path, cameras: list[str] | str | None = None, verify_crc: bool = True,
-                 scenes: list[str] | str | None = None, **_):
-        super().__init__(path)
-        self.camera_filter = parse_cameras(cameras)
-        self.scene_filter = parse_cameras(scenes)
-        self.verify_crc = str(verify_crc).lower() not in ("0", "false", "no")
-        if self.camera_filter:
-            unknown = sorted(set(self.camera_filter) - set(CAMERA_IDS))
-            if unknown:
-                raise TritoolError(f"unknown Waymo camera(s) {unknown}; names are {list(CAMERA_IDS)}")
+    def __init__(self, path: Path, options: WaymoV1Options | None = None):
+        super().__init__(path, options)
+        self.camera_filter = list(self.options.cameras) if self.options.cameras else None
+        self.scene_filter = list(self.options.scenes) if self.options.scenes else None
+        self.verify_crc = self.options.verify_crc
 
     @classmethod
     def detect(cls, path: Path) -> bool:

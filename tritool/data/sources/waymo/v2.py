@@ -25,6 +25,7 @@ Waymo's files, rows are stored in timestamp order).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -34,7 +35,9 @@ from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import sniff_format
 from tritool.data.sources.base import BadRecord, Source, Unit
 from tritool.data.sources.files import check_source_file
-from tritool.data.sources.waymo.v1 import CAMERA_IDS, calibration_extra, camera_name, parse_cameras, seconds_to_ns_us
+from tritool.data.sources.options import SourceOptions, option
+from tritool.data.sources.waymo.v1 import (CAMERA_IDS, calibration_extra, camera_name, check_camera_names,
+                                           seconds_to_ns_us)
 from tritool.errors import TritoolError
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM, make_K
 
@@ -136,22 +139,28 @@ def read_calibrations(path: str | Path) -> dict[int, dict]:
     return out
 
 
+@dataclass(frozen=True)
+class WaymoV2Options(SourceOptions):
+    cameras: tuple[str, ...] | None = option(None, cli="--cameras", help="camera names to keep (default all five)")
+    batch_rows: int = option(16, help="camera_image rows per Parquet read batch")
+
+    def check(self) -> None:
+        check_camera_names(self.cameras)
+        if self.batch_rows < 1:
+            raise TritoolError(f"{self.label('batch_rows')} must be 1 or more, got {self.batch_rows}")
+
+
 class WaymoV2Source(Source):
-    """Options: cameras (names to keep, default all), segments or scenes (segment names to keep, default all),
-    batch_rows (camera_image rows per read batch, default 16)."""
+    """Options: WaymoV2Options (scenes: segment names)."""
 
     format = "waymo-v2"
+    Options = WaymoV2Options
 
-    def __init__(self, path: Path, cameras: list[str] | str | None = None, segments: list[str] | str | None = None,
-                 scenes: list[str] | str | None = None, batch_rows: int = 16, **_):
-        super().__init__(path)
-        self.camera_filter = parse_cameras(cameras)
-        self.segment_filter = parse_cameras(segments) or parse_cameras(scenes)  # a segment is a scene
-        self.batch_rows = int(batch_rows)
-        if self.camera_filter:
-            unknown = sorted(set(self.camera_filter) - set(CAMERA_IDS))
-            if unknown:
-                raise TritoolError(f"unknown Waymo camera(s) {unknown}; names are {list(CAMERA_IDS)}")
+    def __init__(self, path: Path, options: WaymoV2Options | None = None):
+        super().__init__(path, options)
+        self.camera_filter = list(self.options.cameras) if self.options.cameras else None
+        self.segment_filter = list(self.options.scenes) if self.options.scenes else None  # a segment is a scene
+        self.batch_rows = self.options.batch_rows
         self._notes: dict[str, list[str]] = {}
 
     @classmethod
