@@ -165,6 +165,18 @@ def encode_jpeg(img_rgb: np.ndarray, quality: int = 90) -> bytes:
     return buf.tobytes()
 
 
+def encode_depth_png(depth_m: np.ndarray, scale: float, far: str = "clip") -> bytes:
+    """(H, W) metres (0 = none) -> 16-bit PNG bytes in units of `scale` metres (decode_depth's format). Depth
+    beyond 65535 units is clipped to it (far="clip": rendered labels) or left out (far="drop": measurements,
+    which must not claim a range they did not see)."""
+    if far not in ("clip", "drop"):
+        raise ValueError(f"far must be 'clip' or 'drop', got {far!r}")
+    d = np.asarray(depth_m, dtype=np.float64)
+    q = np.round(d / scale)
+    keep = (d > 0) & ((q <= 65535) if far == "drop" else True)
+    return encode_png(np.where(keep, np.clip(q, 1, 65535), 0).astype(np.uint16))
+
+
 def decode_depth(data: bytes, scale: float, where: str = "",
                  max_pixels: int | None = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     """16-bit PNG depth -> (H, W) float32 metres; 0 where there is no depth. The header is checked first

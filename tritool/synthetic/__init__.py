@@ -14,7 +14,6 @@ from .generate import (
     HELD_OUT_SCENE,
     SAMPLE_FRAMES,
     SAMPLE_SCENES,
-    encode_depth_png,
     generate_sample_scenes,
     generate_scene,
     write_sample_data,
@@ -27,6 +26,6 @@ from .scene import Box, Mover, Road, SceneSpec, Trajectory, make_scene
 __all__ = [
     "CAMERA_NAMES", "DEFAULT_DEPTH_SCALE", "DEFAULT_IMAGE_HW", "FRONT_CAMERAS", "HELD_OUT_SCENE", "REAR_CAMERAS",
     "RIG", "SAMPLE_FRAMES", "SAMPLE_SCENES", "Box", "CameraSpec", "Mover", "Road", "SceneSpec", "Trajectory",
-    "camera_spec", "encode_depth_png", "generate_sample_scenes", "generate_scene", "make_scene", "render_camera",
+    "camera_spec", "generate_sample_scenes", "generate_scene", "make_scene", "render_camera",
     "render_view", "rig_cameras", "write_nuscenes", "write_sample_data",
 ]

@@ -18,10 +18,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
-
 from tritool.data.frame import CameraImage, Frame
-from tritool.data.images import encode_jpeg, encode_png
+from tritool.data.images import encode_depth_png, encode_jpeg
 from tritool.errors import TritoolError
 
 from .raycast import render_camera
@@ -45,14 +43,6 @@ LAYOUT_COPY_SCENE = SAMPLE_SCENES[0][0]
 # (the Waymo reader names those CAMERA_6 / CAMERA_7).
 WAYMO_IDS = {"CAM_FRONT_WIDE": 1, "CAM_FRONT_LEFT": 2, "CAM_FRONT_RIGHT": 3, "CAM_REAR_LEFT": 4,
              "CAM_REAR_RIGHT": 5, "CAM_FRONT_TELE": 6, "CAM_REAR": 7}
-
-
-def encode_depth_png(depth_m: np.ndarray, scale: float = DEFAULT_DEPTH_SCALE) -> bytes:
-    """(H, W) metres (0 = none) -> 16-bit PNG bytes in units of `scale` metres."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    q = np.round(d / scale)
-    q = np.where(d > 0, np.clip(q, 1, 65535), 0).astype(np.uint16)
-    return encode_png(q)
 
 
 def generate_scene(
