@@ -6,8 +6,8 @@ import pytest
 from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
-from tritool.data.synthetic.generate import LAYOUT_COPY_SCENE, SAMPLE_FRAMES, WAYMO_IDS
-from tritool.data.sources.waymo_v1 import CAMERA_NAMES as WAYMO_NAMES
+from tritool.synthetic.generate import LAYOUT_COPY_SCENE, SAMPLE_FRAMES, WAYMO_IDS
+from tritool.data.sources.waymo.v1 import CAMERA_NAMES as WAYMO_NAMES
 
 WAYMO_TO_RIG = {WAYMO_NAMES.get(i, f"CAMERA_{i}"): name for name, i in WAYMO_IDS.items()}
 
@@ -19,7 +19,7 @@ def layouts(repo_root, tmp_path_factory):
     for fmt, path, opts in (("nuscenes", sd / "nuscenes", {"scenes": [LAYOUT_COPY_SCENE]}),
                             ("mcap", sd / "mcap", {}), ("waymo-v2", sd / "waymo_v2", {})):
         d = tmp_path_factory.mktemp(fmt)
-        src = open_source(path, "auto", **opts)
+        src = open_source(path, "auto", opts)
         assert src.format == fmt  # --format auto detects each layout
         ingest(src, d, IngestOptions(command="t"))
         out[fmt] = list(ShardSet(d).iter_frames())
