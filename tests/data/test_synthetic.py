@@ -384,3 +384,23 @@ def test_each_image_is_rendered_from_the_pose_at_its_own_timestamp():
         p_road = p_world @ T_road_world[:3, :3].T + T_road_world[:3, 3]
         p_wall = (p_road - np.asarray(wall.center)) @ wall.R  # wall-local; the face towards the ego is x = +0.5
         assert np.abs(p_wall[:, 0] - 0.5).max() < 0.01
+
+
+def test_render_view_through_given_rays_equals_the_pinhole_render():
+    """render_view(rays_cam=...) (the f-theta fixture's path) with a pinhole's own rays gives the pinhole image
+    and depth bit for bit: only the ray source and the box culling differ (whole image instead of rectangles)."""
+    from tritool.geometry.camera import pixel_grid
+    from tritool.synthetic.raycast import render_view
+    from tritool.synthetic.rig import rig_cameras
+
+    scene = make_scene(4)
+    cam = rig_cameras()[0]
+    K = cam.K(SMALL)
+    T = scene.trajectory.T_road_ego(0.3) @ cam.T_ego_cam
+    uv = pixel_grid(*SMALL)
+    rays = np.concatenate([(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(SMALL + (1,))], -1)
+    rgb, depth = render_view(scene, K, T, SMALL, 0.3)
+    rgb2, depth2 = render_view(scene, None, T, SMALL, 0.3, rays_cam=rays)
+    np.testing.assert_array_equal(rgb2, rgb)
+    np.testing.assert_array_equal(depth2, depth)
+    assert (depth > 0).mean() > 0.3  # the view holds ground and boxes, not just sky

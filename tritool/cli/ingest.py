@@ -11,8 +11,8 @@ from tritool.cli.common import console, progress, shown, split_list, user_errors
 
 
 def ingest_cmd(
-    source: Path = typer.Argument(..., help="Source folder or file (nuScenes root, MCAP file/folder, Waymo folder)."),
-    format: str = typer.Option("auto", "--format", "-f", help="auto | nuscenes | mcap | waymo-v1 | waymo-v2 "
+    source: Path = typer.Argument(..., help="Source folder or file (nuScenes root, MCAP file/folder, Waymo folder, PhysicalAI-AV root)."),
+    format: str = typer.Option("auto", "--format", "-f", help="auto | nuscenes | mcap | waymo-v1 | waymo-v2 | physical-ai-av "
                                "(the registry: tritool.data.sources.FORMATS)"),
     out: Path = typer.Option(..., "--out", "-o", help="Shards directory to create or resume."),
     workers: int = typer.Option(1, help="Units (scenes/files) ingested in parallel processes."),
@@ -29,7 +29,11 @@ def ingest_cmd(
     vehicle_frame: Optional[str] = typer.Option(
         None, help="MCAP: vehicle frame id (default: base_link if in the TF tree, else the cameras' deepest common "
                    "ancestor below map/world/odom)."),
-    tolerance_ms: Optional[float] = typer.Option(None, help="MCAP: max spread of camera stamps in one frame."),
+    tolerance_ms: Optional[float] = typer.Option(None, help="MCAP: max spread of camera stamps in one frame; "
+                                                 "PhysicalAI-AV: max distance of a camera's frame from the frame time "
+                                                 "(default 20)."),
+    rate: Optional[float] = typer.Option(None, help="PhysicalAI-AV: frames per second taken from the videos "
+                                         "(default 10)."),
     max_chunk_mb: Optional[float] = typer.Option(None, help="MCAP: most decompressed chunk data held at once "
                                                  "(default 256 MB); larger chunks are refused."),
     max_image_pixels: int = typer.Option(64_000_000, help="Images (and depth PNGs) with more pixels are refused."),
@@ -52,6 +56,7 @@ def ingest_cmd(
             ("sweeps", sweeps or None, "--sweeps"), ("version", version, "--version"),
             ("camera_map", camera_map, "--camera-map"), ("vehicle_frame", vehicle_frame, "--vehicle-frame"),
             ("sync_tolerance_ms", tolerance_ms, "--tolerance-ms"), ("max_chunk_mb", max_chunk_mb, "--max-chunk-mb"),
+            ("rate_hz", rate, "--rate"),
         ] if value is not None}
         for kv in source_option or []:
             name, sep, value = kv.partition("=")

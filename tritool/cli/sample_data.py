@@ -1,5 +1,6 @@
 """`tritool sample-data --out DIR`: regenerate the bundled synthetic rig (deterministic);
-`--scenario planning`: the planning scenes of `tritool bench policy`, on demand (not bundled)."""
+`--scenario planning`: the planning scenes of `tritool bench policy`, on demand (not bundled);
+`--scenario physical-ai-av`: two clips in NVIDIA PhysicalAI-AV's layout (f-theta, H.264), on demand (not bundled)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,9 @@ from tritool.cli.common import console, progress, shown, user_errors
 def sample_data_cmd(
     out: Path = typer.Option(Path("sample_data"), "--out", "-o", help="Folder to (re)write."),
     scenario: str = typer.Option("sample", help="sample: the bundled 12-scene set in every layout; planning: "
-                                                "cruise / curve / lead-brake / obstacle scenes for the policy benchmark."),
+                                                "cruise / curve / lead-brake / obstacle scenes for the policy benchmark; "
+                                                "physical-ai-av: 2 clips of 1 s, 7 f-theta cameras at 72x128, 30 fps "
+                                                "H.264, in PhysicalAI-AV's layout (--seed applies)."),
     scenes: int = typer.Option(120, help="planning: number of scenes (the five scenarios in turn)."),
     seed: int = typer.Option(0, help="planning: seed of the set (same seed and options, same bytes)."),
     frames: int = typer.Option(71, help="planning: frames per scene at 10 Hz (>= 61: 1 s past + 5 s future); "
@@ -36,8 +39,15 @@ def sample_data_cmd(
             console.print(shown(summary if isinstance(summary, str) else f"wrote sample data to {out}: {summary}"),
                           soft_wrap=True)
             return
+        if scenario == "physical-ai-av":
+            from tritool.synthetic.write_physical_ai_av import write_physical_ai_av_sample
+
+            summary = write_physical_ai_av_sample(out, seed)
+            console.print(shown(f"wrote {len(summary['clips'])} PhysicalAI-AV clips ({len(summary['cameras'])} "
+                                f"cameras, {summary['bytes'] / 1e6:.1f} MB) to {summary['path']}"), soft_wrap=True)
+            return
         if scenario != "planning":
-            raise TritoolError(f"--scenario must be sample or planning, got {scenario!r}")
+            raise TritoolError(f"--scenario must be sample, planning or physical-ai-av, got {scenario!r}")
         from tritool.data.dataset import parse_hw
         from tritool.synthetic import CAMERA_NAMES, FRONT_CAMERAS
         from tritool.synthetic.planning import PlanningDataConfig, write_planning_data

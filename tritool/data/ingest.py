@@ -165,6 +165,7 @@ def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool
     written, which marks it `shards_fsynced` (a resume then need not re-hash them); worth it where the
     wait is hidden behind the next units (one process), not in pool workers, which return finished
     records (MCAP benchmark, 2 workers: 540 -> 430-495 MB/s with it)."""
+    source.max_image_pixels = max_image_pixels  # bounds what an adapter decodes itself (video frames)
     writer = ShardWriter(out_dir, unit.id, max_shard_bytes)
     scenes: dict[str, dict] = {}
     skipped: list[dict] = []

@@ -54,7 +54,7 @@ class VideoFrames:
                  max_frames: int = DEFAULT_MAX_FRAMES, threads: int = 0):
         import av
 
-        self.where = where or str(getattr(file, "name", file))
+        self.where = where or str(file if isinstance(file, (str, Path)) else getattr(file, "name", file))
         self.max_pixels = max_pixels
         self.decoded = 0
         try:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tritool.geometry.camera import pixel_grid, pixel_rays, project
+from tritool.geometry.camera import pixel_grid, pixel_rays, project, world_to_camera
 
 from .scene import Box, SceneSpec
 
@@ -322,14 +322,23 @@ def _slab(o_l: np.ndarray, D_l: np.ndarray, half: np.ndarray):
 
 
 # ------------------------------------------------------------------------------------------ render
-def render_view(scene: SceneSpec, K: np.ndarray, T_road_cam: np.ndarray, image_hw: tuple[int, int],
-                t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def render_view(scene: SceneSpec, K: np.ndarray | None, T_road_cam: np.ndarray, image_hw: tuple[int, int],
+                t: float = 0.0, rays_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast one pinhole view. T_road_cam: camera(OpenCV) -> road frame; t: scene time (s) for moving
-    objects. Returns (rgb (H, W, 3) uint8, depth (H, W) float32 camera z of the first hit, 0 = sky)."""
+    objects. Returns (rgb (H, W, 3) uint8, depth (H, W) float32 camera z of the first hit, 0 = sky).
+
+    rays_cam (H, W, 3): each pixel's camera-frame ray with unit z, for a lens that is not a pinhole (the
+    f-theta fixture); K is then unused (None), and boxes are tested against the whole image."""
     H, W = int(image_hw[0]), int(image_hw[1])
-    K = np.asarray(K, dtype=np.float64)
     T = np.asarray(T_road_cam, dtype=np.float64)
-    origin, d = pixel_rays(K, T, pixel_grid(H, W))  # d has unit camera z: t == depth
+    if rays_cam is None:
+        K = np.asarray(K, dtype=np.float64)
+        origin, d = pixel_rays(K, T, pixel_grid(H, W))  # d has unit camera z: t == depth
+        pix = 1.0 / K[0, 0]  # radians a pixel spans at the centre (texture filtering)
+    else:
+        d = np.asarray(rays_cam, dtype=np.float64) @ T[:3, :3].T
+        origin = np.broadcast_to(T[:3, 3], d.shape)
+        pix = float(abs(rays_cam[H // 2, min(W // 2 + 1, W - 1), 0] - rays_cam[H // 2, W // 2, 0])) or 1e-3
     o = T[:3, 3]
     best = np.full((H, W), np.inf)
     box_id = np.full((H, W), -1, dtype=np.int64)
@@ -338,7 +347,11 @@ def render_view(scene: SceneSpec, K: np.ndarray, T_road_cam: np.ndarray, image_h
 
     if boxes:
         corners = np.stack([b.corners() for b in boxes])  # (B, 8, 3)
-        uv, z, _ = project(K, T, corners)
+        if rays_cam is None:
+            uv, z, _ = project(K, T, corners)
+        else:  # no pinhole to bound a box's pixels with: every box is tested against the whole image
+            z = world_to_camera(T, corners)[..., 2]
+            uv = np.zeros(z.shape + (2,))
         zmin = z.min(axis=1)
         behind = z.max(axis=1) <= 1e-3
         if scene.box_cull_distance is not None:  # boxes wholly beyond it are not drawn (planning scenes)
@@ -351,7 +364,7 @@ def render_view(scene: SceneSpec, K: np.ndarray, T_road_cam: np.ndarray, image_h
             box = boxes[i]
             if behind[i]:
                 continue
-            if zmin[i] <= 1e-3:  # straddles the camera plane: test the whole image
+            if zmin[i] <= 1e-3 or rays_cam is not None:  # straddles the camera plane: test the whole image
                 u0, u1, v0, v1 = 0, W, 0, H
             else:
                 u0, u1 = max(int(umin[i]), 0), min(int(umax[i]), W)
@@ -383,7 +396,6 @@ def render_view(scene: SceneSpec, K: np.ndarray, T_road_cam: np.ndarray, image_h
 
     rgb = np.zeros((H, W, 3), dtype=np.float64)
     dist = np.where(sky, 0.0, best) * np.linalg.norm(d, axis=-1)
-    pix = 1.0 / K[0, 0]
     sun = np.asarray(scene.sun_dir, dtype=np.float64)
     sun = sun / np.linalg.norm(sun)
 

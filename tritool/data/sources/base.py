@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import ClassVar, Iterator
 
 from tritool.data.frame import Frame
+from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.data.sources.options import SourceOptions
 
 
@@ -37,6 +38,9 @@ class Source:
 
     format: ClassVar[str] = "?"
     Options: ClassVar[type[SourceOptions]] = SourceOptions
+    # ingest's --max-image-pixels, which the engine sets before reading a unit: an adapter that decodes
+    # (video frames) refuses a larger stream before its first decode, as images.py does for encoded images.
+    max_image_pixels: int | None = DEFAULT_MAX_IMAGE_PIXELS
 
     def __init__(self, path: Path, options: SourceOptions | None = None):
         if options is None:
