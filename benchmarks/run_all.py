@@ -15,6 +15,7 @@ Each benchmark runs in its own process (clean peak-memory numbers) and states it
   dataloader   training frames/s of the data path (7 real-size JPEG cameras -> 320x512 / 64x96, 0-2 workers)
                vs the full-decode + full-size undistort + INTER_AREA path it replaced
   policy       held-out planning: past-only / patch / triplane / Flex tokens, same policy (time vs patch tokens)
+  physical_ai_av  PhysicalAI-AV ingest (7 cameras, 1920x1080 H.264, JPEG q95) vs PyAV decoding the same MP4s
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ BENCHES = {
     "shard_verify": (["shard_verify.py"], ["--quick"]),
     "dataloader": (["dataloader.py"], ["--quick"]),
     "policy": (["policy.py"], ["--quick"]),
+    "physical_ai_av": (["physical_ai_av_ingest.py"], ["--quick"]),
 }
 
 

@@ -190,10 +190,11 @@ class VideoFrames:
 
 def write_mp4(path: str | Path, frames_rgb: Iterable[np.ndarray], pts: Iterable[int], fps: float = 30.0,
               crf: int = 18, gop: int = 30, bframes: int = 0, preset: str = "veryfast",
-              time_base: fractions.Fraction = MICROSECONDS) -> None:
+              time_base: fractions.Fraction = MICROSECONDS, bit_rate: int | None = None) -> None:
     """(H, W, 3) uint8 RGB frames (H, W even) -> H.264 yuv420p MP4 at `path`, frame k at pts[k] ticks of
     `time_base` (default microseconds), a keyframe every `gop` frames and only there, moov at the front
-    (+faststart). crf 0 is lossless in luma (chroma still 4:2:0)."""
+    (+faststart). Quality by `crf` (0 is lossless in luma; chroma still 4:2:0), or an average `bit_rate`
+    (bits/s) instead when given."""
     import av
 
     pts_iter = iter(pts)
@@ -206,8 +207,10 @@ def write_mp4(path: str | Path, frames_rgb: Iterable[np.ndarray], pts: Iterable[
                 stream.width, stream.height, stream.pix_fmt = img.shape[1], img.shape[0], "yuv420p"
                 stream.time_base = stream.codec_context.time_base = time_base
                 # scenecut=0: keyframes exactly every `gop` frames (x264 would add some at picture changes)
-                stream.options = {"crf": str(crf), "g": str(gop), "bf": str(bframes), "preset": preset,
-                                  "x264-params": "scenecut=0"}
+                stream.options = {"g": str(gop), "bf": str(bframes), "preset": preset, "x264-params": "scenecut=0",
+                                  **({"crf": str(crf)} if bit_rate is None else {})}
+                if bit_rate is not None:
+                    stream.bit_rate = int(bit_rate)
             frame = av.VideoFrame.from_ndarray(img, format="rgb24")
             frame.pts, frame.time_base = int(next(pts_iter)), time_base
             for pkt in stream.encode(frame):

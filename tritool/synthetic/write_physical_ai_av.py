@@ -234,10 +234,13 @@ def features_csv(cameras: Sequence[str]) -> str:
 def write_physical_ai_av(out_dir: str | Path, clips: Sequence[tuple[str, int]] = (("clip-0000", 0),),
                          duration_s: float = 0.8, image_hw: tuple[int, int] = (54, 96),
                          cameras: Sequence[str] | None = None, crf: int = 18, gop: int = 15,
-                         scene_for: dict[str, SceneSpec] | None = None) -> dict:
+                         scene_for: dict[str, SceneSpec] | None = None, render=None,
+                         bit_rate: int | None = None) -> dict:
     """Write clips (clip id, scene seed) of `duration_s` into `out_dir` in the dataset's layout (module
     docstring), all in chunk 0. image_hw (H, W) must be even (yuv420p). Returns a summary (clips, cameras,
-    frames per camera, bytes). `scene_for`: clip id -> SceneSpec to use instead of the seed's."""
+    frames per camera, bytes). `scene_for`: clip id -> SceneSpec to use instead of the seed's. `render`:
+    (ClipSpec, CameraSpec, Lens, clip_us) -> (H, W, 3) uint8 RGB instead of ray-casting each frame (the
+    throughput benchmark's 1920x1080 frames); `bit_rate` (bits/s): H.264 at that average rate instead of `crf`."""
     out = Path(out_dir)
     H, W = int(image_hw[0]), int(image_hw[1])
     if H % 2 or W % 2:
@@ -268,11 +271,12 @@ def write_physical_ai_av(out_dir: str | Path, clips: Sequence[tuple[str, int]] =
                 for clip in specs:
                     ts = camera_timestamps(cam, clip.duration_us)
                     mp4 = Path(tmp) / f"{clip.clip_id}.{cam.name}.mp4"
-                    images = (render_ftheta(clip.scene, cam, lenses[cam.name], int(t), clip.start_ns) for t in ts)
+                    images = (render_ftheta(clip.scene, cam, lenses[cam.name], int(t), clip.start_ns) if render is None
+                              else render(clip, cam, lenses[cam.name], int(t)) for t in ts)
                     # a constant-rate stream as a camera's encoder writes it (FFmpeg's MP4 time base for 30 fps,
                     # 512 ticks a frame: the devkit's reader assumes constant rate); the times are the table's
                     write_mp4(mp4, images, [k * MP4_TICKS_PER_FRAME for k in range(len(ts))], fps=VIDEO_FPS, crf=crf,
-                              gop=gop, time_base=MP4_TIME_BASE)
+                              gop=gop, time_base=MP4_TIME_BASE, bit_rate=bit_rate)
                     _zip_write(zf, f"{clip.clip_id}.{cam.name}.mp4", mp4.read_bytes(), compress=False)
                     _zip_write(zf, f"{clip.clip_id}.{cam.name}.timestamps.parquet",
                                _parquet_bytes({"timestamp": ts.tolist()}), compress=True)
