@@ -148,11 +148,17 @@ def decode_rgb(data: bytes, fmt: str, where: str = "", width: int | None = None,
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def encode_png(img: np.ndarray) -> bytes:
-    """(H, W, 3) uint8 RGB or (H, W) uint8/uint16 -> PNG bytes."""
+# PNG settings for sparse images (LiDAR depth: ~0.2-0.5% of the pixels set): no row filter, run-length zlib.
+# A 1936x1216 DGP LiDAR depth PNG: 23.5 kB in ~20 ms, against 25.2 kB in ~150-200 ms with the default filters
+# and strategy at level 9 (measured on the shared scene, 2 busy cores).
+SPARSE_PNG = (cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE)
+
+
+def encode_png(img: np.ndarray, sparse: bool = False) -> bytes:
+    """(H, W, 3) uint8 RGB or (H, W) uint8/uint16 -> PNG bytes (sparse: SPARSE_PNG settings; same pixels)."""
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9, *(SPARSE_PNG if sparse else ())])
     if not ok:
         raise TritoolError("PNG encoding failed")
     return buf.tobytes()
@@ -165,16 +171,20 @@ def encode_jpeg(img_rgb: np.ndarray, quality: int = 90) -> bytes:
     return buf.tobytes()
 
 
-def encode_depth_png(depth_m: np.ndarray, scale: float, far: str = "clip") -> bytes:
+def encode_depth_png(depth_m: np.ndarray, scale: float, far: str = "clip", sparse: bool = False) -> bytes:
     """(H, W) metres (0 = none) -> 16-bit PNG bytes in units of `scale` metres (decode_depth's format). Depth
     beyond 65535 units is clipped to it (far="clip": rendered labels) or left out (far="drop": measurements,
-    which must not claim a range they did not see)."""
+    which must not claim a range they did not see). sparse: encode_png's settings for mostly-empty images."""
     if far not in ("clip", "drop"):
         raise ValueError(f"far must be 'clip' or 'drop', got {far!r}")
-    d = np.asarray(depth_m, dtype=np.float64)
-    q = np.round(d / scale)
-    keep = (d > 0) & ((q <= 65535) if far == "drop" else True)
-    return encode_png(np.where(keep, np.clip(q, 1, 65535), 0).astype(np.uint16))
+    d = np.asarray(depth_m)
+    at = np.flatnonzero(d.reshape(-1) > 0)  # only the pixels with depth are converted (LiDAR: a few thousand)
+    q = np.round(d.reshape(-1)[at].astype(np.float64) / scale)
+    if far == "drop":
+        at, q = at[q <= 65535], q[q <= 65535]
+    out = np.zeros(d.size, dtype=np.uint16)
+    out[at] = np.clip(q, 1, 65535)
+    return encode_png(out.reshape(d.shape), sparse=sparse)
 
 
 def decode_depth(data: bytes, scale: float, where: str = "",

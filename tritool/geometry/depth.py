@@ -18,14 +18,18 @@ def points_depth_image(points_a: np.ndarray, T_a_cam: np.ndarray, K: np.ndarray,
     A point lands on the pixel whose centre is nearest its projection: pixel (i, j) covers
     u in [i - 0.5, i + 0.5), v in [j - 0.5, j + 0.5). Points behind the camera (z <= 1e-6) or landing outside
     the image are dropped; where several land on one pixel the NEAREST (smallest z) is kept, whatever their
-    order (DGP's own generate_depth_map keeps the last one written). Computed in float64."""
+    order (DGP's own generate_depth_map keeps the last one written). Projected in float64."""
     p = np.asarray(points_a, dtype=np.float64).reshape(-1, 3)
     uv, z, in_front = project(np.asarray(K, dtype=np.float64), np.asarray(T_a_cam, dtype=np.float64), p)
     col = np.floor(uv[:, 0] + 0.5)
     row = np.floor(uv[:, 1] + 0.5)
     keep = in_front & (col >= 0) & (col < width) & (row >= 0) & (row < height)  # NaN compares False: dropped
     flat = row[keep].astype(np.int64) * int(width) + col[keep].astype(np.int64)
-    depth = np.full(int(height) * int(width), np.inf, dtype=np.float64)
-    np.minimum.at(depth, flat, z[keep])
-    depth[np.isinf(depth)] = 0.0
-    return depth.reshape(int(height), int(width)).astype(np.float32)
+    zk = z[keep]
+    order = np.lexsort((zk, flat))  # by pixel, nearest first within a pixel
+    flat, zk = flat[order], zk[order]
+    first = np.ones(flat.size, dtype=bool)
+    first[1:] = flat[1:] != flat[:-1]
+    depth = np.zeros(int(height) * int(width), dtype=np.float32)  # only the landed pixels are touched
+    depth[flat[first]] = zk[first]
+    return depth.reshape(int(height), int(width))

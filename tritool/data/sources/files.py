@@ -68,3 +68,41 @@ def read_json_file(path: str | Path, what: str = "JSON file"):
         raise TritoolError(f"{what}: not valid JSON ({e})", path) from None
     except OSError as e:
         raise TritoolError(f"cannot read {what} ({e.strerror or e})", path) from None
+
+
+def relative_name_problem(name) -> str | None:
+    """Why a file name read from a source's metadata cannot name a file inside the source folder (None:
+    it can): missing, not text, a NUL, absolute, or a `..` part. Checked on the name, not the resolved path:
+    the folder's subfolders may be links to other disks."""
+    from pathlib import PurePosixPath
+
+    if not isinstance(name, str) or not name:
+        return "is missing or not a string"
+    if "\x00" in name:
+        return "contains a NUL character"
+    if PurePosixPath(name).is_absolute() or Path(name).is_absolute():
+        return "is an absolute path"
+    if ".." in PurePosixPath(name).parts:
+        return "has a '..' part"
+    return None
+
+
+def read_record_file(path: str | Path, what: str, max_bytes: int | None = None):
+    """read_source_file for a file one record needs (an image, a point cloud): bytes, or that record's
+    BadRecord naming the file ("cannot read <what> (<why>)", not a regular file, over `max_bytes`), which
+    ingest skips under --skip-bad."""
+    from tritool.data.sources.base import BadRecord
+
+    try:
+        with open_source_file(path, what) as f:
+            size = os.fstat(f.fileno()).st_size
+            if max_bytes is not None and size > max_bytes:
+                return BadRecord(str(path), f"{what} of {size} bytes is over the {max_bytes} byte limit")
+            data = f.read(size)
+    except OSError as e:
+        return BadRecord(str(path), f"cannot read {what} ({e.strerror or e})")
+    except TritoolError as e:
+        return BadRecord(str(path), e.message)
+    if len(data) != size:
+        return BadRecord(str(path), f"{what} shrank while it was read ({len(data)} of {size} bytes)")
+    return data
