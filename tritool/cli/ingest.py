@@ -11,8 +11,9 @@ from tritool.cli.common import console, progress, shown, split_list, user_errors
 
 
 def ingest_cmd(
-    source: Path = typer.Argument(..., help="Source folder or file (nuScenes root, MCAP file/folder, Waymo folder)."),
-    format: str = typer.Option("auto", "--format", "-f", help="auto | nuscenes | mcap | waymo-v1 | waymo-v2 "
+    source: Path = typer.Argument(..., help="Source folder or file (nuScenes root, MCAP file/folder, Waymo folder, "
+                                            "DGP dataset folder or JSON)."),
+    format: str = typer.Option("auto", "--format", "-f", help="auto | nuscenes | mcap | waymo-v1 | waymo-v2 | dgp "
                                "(the registry: tritool.data.sources.FORMATS)"),
     out: Path = typer.Option(..., "--out", "-o", help="Shards directory to create or resume."),
     workers: int = typer.Option(1, help="Units (scenes/files) ingested in parallel processes."),
@@ -22,6 +23,9 @@ def ingest_cmd(
     cameras: Optional[str] = typer.Option(None, help="Comma-separated camera names to keep (default all)."),
     sweeps: bool = typer.Option(False, help="nuScenes: also use non-keyframe images (grouped by time)."),
     version: Optional[str] = typer.Option(None, help="nuScenes: version folder (default: the only one)."),
+    lidar_depth: Optional[bool] = typer.Option(None, "--lidar-depth/--no-lidar-depth",
+                                               help="nuScenes, DGP: LiDAR sweeps projected into each camera as its "
+                                                    "depth labels (default: off for nuScenes, on for DGP)."),
     val_scenes: Optional[str] = typer.Option(None, help="Comma-separated scenes for the held-out split."),
     val_fraction: float = typer.Option(0.2, help="Fraction of scenes held out when --val-scenes is not given."),
     max_shard_mb: float = typer.Option(512.0, help="Shard size limit (MB)."),
@@ -50,6 +54,7 @@ def ingest_cmd(
         given = {name: (value, flag) for name, value, flag in [
             ("scenes", split_list(scenes), "--scenes"), ("cameras", split_list(cameras), "--cameras"),
             ("sweeps", sweeps or None, "--sweeps"), ("version", version, "--version"),
+            ("lidar_depth", lidar_depth, "--lidar-depth" if lidar_depth else "--no-lidar-depth"),
             ("camera_map", camera_map, "--camera-map"), ("vehicle_frame", vehicle_frame, "--vehicle-frame"),
             ("sync_tolerance_ms", tolerance_ms, "--tolerance-ms"), ("max_chunk_mb", max_chunk_mb, "--max-chunk-mb"),
         ] if value is not None}

@@ -1,5 +1,6 @@
 """`tritool sample-data --out DIR`: regenerate the bundled synthetic rig (deterministic);
-`--scenario planning`: the planning scenes of `tritool bench policy`, on demand (not bundled)."""
+`--scenario planning`: the planning scenes of `tritool bench policy`, on demand (not bundled);
+`--scenario dgp`: synthetic scenes with a ray-cast LiDAR as a DGP SceneDataset, on demand (not bundled)."""
 
 from __future__ import annotations
 
@@ -14,13 +15,18 @@ from tritool.cli.common import console, progress, shown, user_errors
 def sample_data_cmd(
     out: Path = typer.Option(Path("sample_data"), "--out", "-o", help="Folder to (re)write."),
     scenario: str = typer.Option("sample", help="sample: the bundled 12-scene set in every layout; planning: "
-                                                "cruise / curve / lead-brake / obstacle scenes for the policy benchmark."),
-    scenes: int = typer.Option(120, help="planning: number of scenes (the five scenarios in turn)."),
-    seed: int = typer.Option(0, help="planning: seed of the set (same seed and options, same bytes)."),
-    frames: int = typer.Option(71, help="planning: frames per scene at 10 Hz (>= 61: 1 s past + 5 s future); "
-                                        "frames 10 .. frames-51 are the anchors."),
-    image_size: str = typer.Option("48x72", help="planning: rendered image size HxW."),
-    cams: str = typer.Option("front", help="planning: front (the 4 front-facing cameras) or all (7)."),
+                                                "cruise / curve / lead-brake / obstacle scenes for the policy benchmark; "
+                                                "dgp: scenes with a ray-cast LiDAR as a DGP SceneDataset."),
+    scenes: Optional[int] = typer.Option(None, help="planning: number of scenes (the five scenarios in turn; "
+                                                    "default 120); dgp: default 2 (the last is the val split)."),
+    seed: int = typer.Option(0, help="planning, dgp: seed of the set (same seed and options, same bytes)."),
+    frames: Optional[int] = typer.Option(None, help="planning: frames per scene at 10 Hz (>= 61: 1 s past + 5 s "
+                                                    "future; default 71); frames 10 .. frames-51 are the anchors. "
+                                                    "dgp: default 3."),
+    image_size: Optional[str] = typer.Option(None, help="planning: rendered image size HxW (default 48x72); dgp: "
+                                                        "default 160x256."),
+    cams: Optional[str] = typer.Option(None, help="front (the 4 front-facing cameras) or all (7); default: front "
+                                                  "for planning, all for dgp."),
     depth: bool = typer.Option(False, help="planning: also write ground-truth depth PNGs."),
     workers: Optional[int] = typer.Option(None, help="Processes rendering scenes (default: CPU count)."),
 ):
@@ -36,14 +42,29 @@ def sample_data_cmd(
             console.print(shown(summary if isinstance(summary, str) else f"wrote sample data to {out}: {summary}"),
                           soft_wrap=True)
             return
-        if scenario != "planning":
-            raise TritoolError(f"--scenario must be sample or planning, got {scenario!r}")
+        if scenario not in ("planning", "dgp"):
+            raise TritoolError(f"--scenario must be sample, planning or dgp, got {scenario!r}")
         from tritool.data.dataset import parse_hw
         from tritool.synthetic import CAMERA_NAMES, FRONT_CAMERAS
         from tritool.synthetic.planning import PlanningDataConfig, write_planning_data
 
+        cams = cams or ("all" if scenario == "dgp" else "front")
         if cams not in ("front", "all"):
             raise TritoolError(f"--cams must be front or all, got {cams!r}")
+        if scenario == "dgp":
+            from tritool.synthetic.write_dgp import write_dgp_sample
+
+            for name, value in (("--scenes", scenes), ("--frames", frames)):
+                if value is not None and value < 1:
+                    raise TritoolError(f"{name} must be 1 or more, got {value}")
+            with progress() as bar:
+                bar.add_task("render", total=None, info="")
+                summary = write_dgp_sample(out, scenes or 2, frames or 3, parse_hw(image_size or "160x256"),
+                                           FRONT_CAMERAS if cams == "front" else CAMERA_NAMES, seed)
+            console.print(shown(f"wrote {len(summary['scenes'])} DGP scenes ({summary['samples']} samples, "
+                                f"{summary['images']} images, LiDAR) to {summary['path']}"), soft_wrap=True)
+            return
+        scenes, frames, image_size = scenes or 120, frames or 71, image_size or "48x72"
         cfg = PlanningDataConfig(scenes=scenes, seed=seed, frames=frames, image_hw=parse_hw(image_size),
                                  cameras=FRONT_CAMERAS if cams == "front" else CAMERA_NAMES, depth=depth)
         with progress() as bar:

@@ -21,6 +21,7 @@ FORMATS: dict[str, tuple[str, str]] = {
     "mcap": ("tritool.data.sources.mcap", "McapSource"),
     "waymo-v1": ("tritool.data.sources.waymo", "WaymoV1Source"),
     "waymo-v2": ("tritool.data.sources.waymo", "WaymoV2Source"),
+    "dgp": ("tritool.data.sources.dgp", "DgpSource"),
 }
 
 
