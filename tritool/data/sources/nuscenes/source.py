@@ -15,25 +15,35 @@ else an ego_pose row exactly there, else the SE(3) interpolation (slerp + linear
 and after it when they are at most `MAX_POSE_GAP_US` apart; with none of these (trimmed tables) the frame
 takes the anchor camera's timestamp and ego pose instead, never a pose from another time. unit_report()
 counts which rule each frame used (`frame_pose`). Each image keeps its own ego_pose (`CameraImage.T_world_ego`).
+
+Depth: `depth/<CAM>/<stem>.png` labels when the folder has them (tritool's synthetic layout); with
+`lidar_depth` instead the frame's LIDAR_TOP sweep (its sample's keyframe sweep; with sweeps the one nearest the
+frame within sweep_tolerance_ms): the `.pcd.bin` (float32 x, y, z, intensity, ring, in the LIDAR_TOP frame)
+taken to world by its own calibrated_sensor and ego_pose and into each camera at that image's ego pose, then
+sources/lidar.py (nearest point per pixel). A frame without a sweep gets no depth; unit_report() counts
+`lidar_depth` frames, points and pixels.
 """
 
 from __future__ import annotations
 
+import json
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Iterator
+from typing import ClassVar, Iterator
 
 import numpy as np
 
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import sniff_format
 from tritool.data.sources.base import BadRecord, Source, Unit
-from tritool.data.sources.files import read_json_file, read_source_file
+from tritool.data.sources.files import read_json_file, read_record_file, read_source_file, relative_name_problem
+from tritool.data.sources.lidar import LIDAR_DEPTH_SCALE, lidar_depth_png, read_lidar_bin
 from tritool.data.sources.options import SourceOptions, option
 from tritool.errors import TritoolError
-from tritool.geometry.se3 import T_from_quat_wxyz, interpolate_T
+from tritool.geometry.se3 import T_from_quat_wxyz, interpolate_T, invert_T
 
+LIDAR_CHANNEL = "LIDAR_TOP"
 REQUIRED_TABLES = ("sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose")
 MAX_POSE_GAP_US = 100_000  # interpolate a frame's pose between ego poses at most 0.1 s apart (nuScenes: ~10 ms)
 FORMATS = {"jpg": "jpeg", "jpeg": "jpeg", "png": "png"}
@@ -60,6 +70,10 @@ class NuScenesOptions(SourceOptions):
     cameras: tuple[str, ...] | None = option(None, cli="--cameras", help="camera channels to keep (default all)")
     sweep_tolerance_ms: float = option(50.0, help="sweeps: max distance of a camera's image from the anchor's")
     anchor_camera: str = option("CAM_FRONT", help="the camera whose timestamps frame the sweeps")
+    lidar_depth: bool = option(False, cli="--lidar-depth", help="LIDAR_TOP sweeps projected into each camera as "
+                                                                "its depth PNG (instead of depth/ labels)")
+
+    ADDED: ClassVar[tuple[str, ...]] = ("lidar_depth",)  # after part records carried fingerprints
 
     def check(self) -> None:
         if self.sweep_tolerance_ms < 0:
@@ -82,6 +96,7 @@ class NuScenesSource(Source):
         self.anchor_camera = o.anchor_camera
         self._t = None
         self._pose_counts: dict[str, Counter] = {}  # unit id -> how each frame's pose was found (this process)
+        self._depth_counts: dict[str, Counter] = {}  # unit id -> LiDAR depth counts (lidar_depth; this process)
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -100,6 +115,7 @@ class NuScenesSource(Source):
         d.pop("_by_scene", None)
         d.pop("_calib", None)
         d.pop("_has_depth", None)
+        d.pop("_lidar_by_scene", None)
         return d
 
     # ---------------------------------------------------------------------------------------- tables
@@ -130,15 +146,7 @@ class NuScenesSource(Source):
         (tables are untrusted: `../../etc/passwd` or `/etc/passwd` would copy that file into the shards).
         Checked on the name, not the resolved path: the root's folders may be links to other disks."""
         fn = sd.get("filename")
-        bad = None
-        if not isinstance(fn, str) or not fn:
-            bad = "is missing or not a string"
-        elif "\x00" in fn:
-            bad = "contains a NUL character"
-        elif PurePosixPath(fn).is_absolute() or Path(fn).is_absolute():
-            bad = "is an absolute path"
-        elif ".." in PurePosixPath(fn).parts:
-            bad = "has a '..' part"
+        bad = relative_name_problem(fn)
         if bad:
             raise TritoolError(f"sample_data token {sd.get('token')}: filename {fn!r} {bad}; image files must lie "
                                f"inside the dataset root {self.path}", self.version_dir / "sample_data.json")
@@ -201,10 +209,37 @@ class NuScenesSource(Source):
             if unknown:
                 raise TritoolError(f"unknown scene(s) {unknown}; this source has {names}", self.version_dir)
             names = [n for n in names if n in self.scene_filter]
+        lidar = self._lidar_sample_data() if self.options.lidar_depth else {}
         return [
-            Unit(id=n, scenes=(n,), files=tuple(str(self.path / r["filename"]) for r in by_scene[n]))
+            Unit(id=n, scenes=(n,),
+                 files=tuple(str(self.path / r["filename"]) for r in [*by_scene[n], *lidar.get(n, [])]))
             for n in names
         ]
+
+    def _lidar_sample_data(self) -> dict[str, list[dict]]:
+        """scene name -> LIDAR_TOP sample_data records (keyframes; with sweeps all), sorted by timestamp; once
+        per process (lidar_depth only)."""
+        if getattr(self, "_lidar_by_scene", None) is not None:
+            return self._lidar_by_scene
+        t = self.t
+        by_scene = defaultdict(list)
+        for sd in t["sample_data"].values():
+            cs = t["calibrated_sensor"].get(sd.get("calibrated_sensor_token"))
+            channel = sd.get("channel") or (t["sensor"].get(cs.get("sensor_token"), {}).get("channel") if cs else None)
+            filename = sd.get("filename") if isinstance(sd.get("filename"), str) else ""
+            if (channel or PurePosixPath(filename).parent.name) != LIDAR_CHANNEL:
+                continue
+            if not self.sweeps and not sd.get("is_key_frame", False):
+                continue
+            sample = t["sample"].get(sd.get("sample_token"))
+            if sample is None or not isinstance(sd.get("timestamp"), int):
+                continue
+            self._check_filename(sd)
+            by_scene[self._scene_name(sample["scene_token"])].append(sd)
+        for v in by_scene.values():
+            v.sort(key=lambda r: r["timestamp"])
+        self._lidar_by_scene = dict(by_scene)
+        return self._lidar_by_scene
 
     def describe(self) -> dict:
         return {
@@ -212,18 +247,27 @@ class NuScenesSource(Source):
             "path": str(self.path),
             "version": self.version_dir.name,
             "mode": "sweeps" if self.sweeps else "keyframes",
+            **({"depth": f"{LIDAR_CHANNEL} projected into each camera via world (the sweep's and each image's ego "
+                         f"pose), nearest point per pixel, {LIDAR_DEPTH_SCALE} m per unit"}
+               if self.options.lidar_depth else {}),
         }
 
     def frames(self, unit: Unit) -> Iterator[Frame | BadRecord]:
         records = self._camera_sample_data()[unit.id]
         groups = self._group_sweeps(records) if self.sweeps else self._group_keyframes(records)
         counts = self._pose_counts[unit.id] = Counter()
+        self._depth_counts[unit.id] = Counter()
         for index, (ts_us, sample_token, members, anchor) in enumerate(groups):
             yield from self._frame(unit.id, index, ts_us, sample_token, members, anchor, counts)
 
     def unit_report(self, unit: Unit) -> dict | None:
         counts = self._pose_counts.get(unit.id)
-        return None if counts is None else {"frame_pose": dict(sorted(counts.items()))}
+        if counts is None:
+            return None
+        report = {"frame_pose": dict(sorted(counts.items()))}
+        if self.options.lidar_depth:
+            report["lidar_depth"] = dict(sorted(self._depth_counts.get(unit.id, Counter()).items()))
+        return report
 
     # ------------------------------------------------------------------------------------- grouping
     def _group_keyframes(self, records):
@@ -280,6 +324,12 @@ class NuScenesSource(Source):
         t = self.t
         tables = self.version_dir
         sample_data_json = str(tables / "sample_data.json")
+        lidar = None
+        if self.options.lidar_depth:
+            lidar = self._lidar_sweep(scene, int(ts_us), sample_token)
+            if isinstance(lidar, BadRecord):
+                yield lidar
+                return
         cams = []
         for sd in members:
             where = f"{sample_data_json} token {sd['token']}"
@@ -299,16 +349,30 @@ class NuScenesSource(Source):
                     yield v
                     return
             img_path = self.path / sd["filename"]
-            try:
-                data = read_source_file(img_path, "camera image")
-            except OSError as e:
-                yield BadRecord(str(img_path), f"cannot read image ({e.strerror or e})")
-                return
-            except TritoolError as e:  # a FIFO or device where the image should be
-                yield BadRecord(str(img_path), e.message)
+            data = read_record_file(img_path, "camera image")  # missing, unreadable, a FIFO or a device: bad record
+            if isinstance(data, BadRecord):
+                yield data
                 return
             fmt = FORMATS.get(str(sd.get("fileformat", img_path.suffix.lstrip("."))).lower()) or sniff_format(data)
-            depth_bytes, depth_scale = self._depth_for(sd["filename"])
+            extra = "{}"
+            if not self.options.lidar_depth:
+                depth_bytes, depth_scale = self._depth_for(sd["filename"])
+            elif lidar is None:  # this frame has no sweep: no depth (never the depth/ labels instead)
+                depth_bytes, depth_scale = None, 0.0
+            else:  # the sweep through world into this camera at its own ego pose (motion between the two)
+                width, height = int(sd.get("width") or 0), int(sd.get("height") or 0)
+                made = lidar_depth_png(lidar[0], invert_T(lidar[1]) @ T_world_ego @ T_ego_cam, K, width, height,
+                                       where) if width > 0 and height > 0 else (None, 0, 0)
+                if isinstance(made, BadRecord):
+                    yield made
+                    return
+                depth_bytes, kept, beyond = made
+                depth_scale = LIDAR_DEPTH_SCALE if depth_bytes is not None else 0.0
+                self._depth_counts[scene]["pixels"] += kept
+                self._depth_counts[scene]["beyond_range"] += beyond
+                extra = json.dumps({"depth": {"from": LIDAR_CHANNEL, "lidar_sample_data": lidar[2],
+                                              "rule": "nearest LiDAR point per pixel", "pixels": kept}},
+                                   sort_keys=True)
             cams.append(
                 CameraImage(
                     name=sd["_channel"],
@@ -323,6 +387,7 @@ class NuScenesSource(Source):
                     T_world_ego=T_world_ego,
                     depth_bytes=depth_bytes,
                     depth_scale=depth_scale,
+                    extra_json=extra,
                     source_ref=str(img_path),
                 )
             )
@@ -366,6 +431,38 @@ class NuScenesSource(Source):
             order = np.argsort(stamps, kind="stable")
             self._pose_index_ = (stamps[order], [rows[k] for k in order])
         return self._pose_index_
+
+    def _lidar_sweep(self, scene: str, ts_us: int, sample_token: str):
+        """(points (N, 3) in the LIDAR_TOP frame, T_world_lidar, sample_data token) of the frame's sweep: its
+        sample's keyframe sweep, with sweeps the one nearest ts_us within sweep_tolerance_ms; None when it has
+        none (counted); a BadRecord when it cannot be read."""
+        counts = self._depth_counts.setdefault(scene, Counter())
+        records = self._lidar_sample_data().get(scene, [])
+        if self.sweeps:
+            best = min(records, key=lambda r: abs(r["timestamp"] - ts_us), default=None)
+            if best is not None and abs(best["timestamp"] - ts_us) * 1000 > self.sweep_tolerance_ns:
+                best = None
+        else:
+            best = next((r for r in records if r.get("sample_token") == sample_token), None)
+        if best is None:
+            counts["frames_without_lidar"] += 1
+            return None
+        where = f"{self.version_dir / 'sample_data.json'} token {best['token']}"
+        cs = self.t["calibrated_sensor"].get(best.get("calibrated_sensor_token"))
+        if cs is None:
+            return BadRecord(where, f"calibrated_sensor token {best.get('calibrated_sensor_token')} not found in "
+                                    f"calibrated_sensor.json ({LIDAR_CHANNEL})")
+        T_ego_lidar = _pose(cs, f"{self.version_dir / 'calibrated_sensor.json'} token {cs['token']}")
+        T_world_ego = self._ego_pose(best.get("ego_pose_token"), where)
+        for v in (T_ego_lidar, T_world_ego):
+            if isinstance(v, BadRecord):
+                return v
+        points = read_lidar_bin(self.path / best["filename"])
+        if isinstance(points, BadRecord):
+            return points
+        counts["frames"] += 1
+        counts["points"] += len(points)
+        return points, T_world_ego @ T_ego_lidar, best["token"]
 
     def _depth_for(self, filename: str) -> tuple[bytes | None, float]:
         """Optional depth labels beside the images (tritool's synthetic layouts): depth/<CAM>/<stem>.png
