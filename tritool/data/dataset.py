@@ -139,6 +139,26 @@ def images_to_tensor(imgs: Sequence[np.ndarray]) -> torch.Tensor:
     return x.to(torch.float32, memory_format=torch.contiguous_format).div_(255.0)
 
 
+def resize_depth(depth: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Depth labels (H0, W0) metres (0 = none) at size hw = (H, W): each pixel takes the source pixel under
+    its centre (INTER_NEAREST_EXACT: source pixel floor((j + 0.5) / f), the pixel-centre rule); where that
+    one has no depth, the nearest of the depths whose source pixel centres fall inside the pixel. Sparse
+    labels need it: LiDAR depth covers ~0.2% of a 1936x1216 DGP image, and nearest alone kept one source
+    pixel in f^2 (at 64x96, ~13 of its ~5,000 points)."""
+    H, W = int(hw[0]), int(hw[1])
+    d = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST_EXACT)
+    holes = d <= 0
+    if (H < depth.shape[0] or W < depth.shape[1]) and holes.any():
+        r, c = np.nonzero(depth > 0)
+        rows = np.minimum(((r + 0.5) * (H / depth.shape[0])).astype(np.int64), H - 1)
+        cols = np.minimum(((c + 0.5) * (W / depth.shape[1])).astype(np.int64), W - 1)
+        pooled = np.full(H * W, np.inf, dtype=np.float32)
+        np.minimum.at(pooled, rows * W + cols, depth[r, c])
+        pooled = pooled.reshape(H, W)
+        d = np.where(holes & np.isfinite(pooled), pooled, d)
+    return d
+
+
 def load_views(cam: CameraImage, sizes: Sequence[tuple[int, int] | None], with_depth: bool = False,
                where: str = "", max_pixels: int | None = DEFAULT_MAX_IMAGE_PIXELS, as_arrays: bool = False) -> list[tuple]:
     """One camera image decoded once, at the DCT scale the largest of `sizes` allows, then per size (None: the
@@ -187,8 +207,8 @@ def load_views(cam: CameraImage, sizes: Sequence[tuple[int, int] | None], with_d
                 K_d = resize_intrinsics(K, (H0, W0), depth.shape[:2])
                 d = cv2.remap(depth, *undistort_maps(*dist, K_d, K_t, hw), cv2.INTER_NEAREST,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            elif depth.shape[:2] != hw:  # _EXACT: source pixel floor((j + 0.5) / f), the pixel-centre rule
-                d = cv2.resize(depth, (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST_EXACT)
+            elif depth.shape[:2] != hw:
+                d = resize_depth(depth, hw)
             else:
                 d = depth
         out.append((im, K_t, d))
