@@ -22,6 +22,7 @@ FORMATS: dict[str, tuple[str, str]] = {
     "waymo-v1": ("tritool.data.sources.waymo", "WaymoV1Source"),
     "waymo-v2": ("tritool.data.sources.waymo", "WaymoV2Source"),
     "physical-ai-av": ("tritool.data.sources.physical_ai_av", "PhysicalAIAVSource"),
+    "dgp": ("tritool.data.sources.dgp", "DgpSource"),
 }
 
 
