@@ -18,6 +18,7 @@ Each benchmark runs in its own process (clean peak-memory numbers) and states it
   budget_replan fit's time budget on simulated step times (slow-downs, spikes): finished inside? vs one fixed plan
   fit_busy     cpu-small fit steps/s quiet and beside a spinning process, one thread per core (before issue 22)
                vs fit's default choice now; full runs only (four fit processes: 20-55 s even at --quick size)
+  physical_ai_av  PhysicalAI-AV ingest (7 cameras, 1920x1080 H.264, JPEG q95) vs PyAV decoding the same MP4s
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ BENCHES = {
     "policy": (["policy.py"], ["--quick"]),
     "budget_replan": (["budget_replan.py"], ["--quick"]),
     "fit_busy": (["fit_busy.py"], None),  # None: not part of --quick (the suite runs --quick)
+    "physical_ai_av": (["physical_ai_av_ingest.py"], ["--quick"]),
 }
 
 

@@ -8,10 +8,10 @@ import pytest
 from tests.data.io_frames import make_frames
 from tritool.data.ingest import IngestOptions, ingest
 from tritool.data.sources import open_source
-from tritool.data.sources.tfrecord import scan_records, write_records
-from tritool.data.synthetic.write_mcap import RawMessage, write_mcap
-from tritool.data.synthetic.write_waymo_v1 import camera_id_map, frame_message, write_waymo_v1_tfrecord
-from tritool.data.synthetic.write_waymo_v2 import write_waymo_v2
+from tritool.data.sources.waymo.tfrecord import scan_records, write_records
+from tritool.synthetic.write_mcap import RawMessage, write_mcap
+from tritool.synthetic.write_waymo_v1 import camera_id_map, frame_message, write_waymo_v1_tfrecord
+from tritool.synthetic.write_waymo_v2 import write_waymo_v2
 from tritool.errors import TritoolError
 
 
@@ -25,7 +25,7 @@ def assert_clean(out):
 def fails(path, fmt, out, match, names=None, **opts):
     """Ingest must raise TritoolError (one line, naming `names` or the file, containing `match`)."""
     with pytest.raises(TritoolError) as ei:
-        ingest(open_source(path, fmt, **opts), out, IngestOptions(command="t"))
+        ingest(open_source(path, fmt, opts), out, IngestOptions(command="t"))
     msg = str(ei.value)
     assert "\n" not in msg
     assert str(names or path) in msg, msg
@@ -35,7 +35,7 @@ def fails(path, fmt, out, match, names=None, **opts):
 
 
 def skips(path, fmt, out, n_skipped, match, **opts):
-    m = ingest(open_source(path, fmt, **opts), out, IngestOptions(skip_bad=True, command="t"))
+    m = ingest(open_source(path, fmt, opts), out, IngestOptions(skip_bad=True, command="t"))
     assert len(m["skipped"]) == n_skipped, m["skipped"]
     assert any(match in s["reason"] for s in m["skipped"]), m["skipped"]
     return m

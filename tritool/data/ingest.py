@@ -80,14 +80,15 @@ class IngestOptions:
 
 def run_fingerprint(source: Source, opts: IngestOptions) -> dict:
     """What every unit's shards depend on besides its own files: the shard format, the source's format,
-    resolved path and options (Source.output_options), and the ingest options that change the shards.
+    resolved path and options (SourceOptions.fingerprint: all but the selection options), and the ingest options
+    that change the shards.
     Split options (--val-scenes, --val-fraction) only change the manifest, which every run rewrites; --part
     and --workers change which process writes a unit, not what it holds."""
     return {
         "format": f"{FORMAT_NAME}/{FORMAT_VERSION}",
         "source_format": source.format,
         "source": os.path.realpath(source.path),
-        "options": source.output_options(),
+        "options": source.options.fingerprint(),
         "skip_bad": bool(opts.skip_bad),
         "max_shard_bytes": int(opts.max_shard_bytes),
         "max_image_pixels": int(opts.max_image_pixels),
@@ -164,6 +165,7 @@ def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool
     written, which marks it `shards_fsynced` (a resume then need not re-hash them); worth it where the
     wait is hidden behind the next units (one process), not in pool workers, which return finished
     records (MCAP benchmark, 2 workers: 540 -> 430-495 MB/s with it)."""
+    source.max_image_pixels = max_image_pixels  # bounds what an adapter decodes itself (video frames)
     writer = ShardWriter(out_dir, unit.id, max_shard_bytes)
     scenes: dict[str, dict] = {}
     skipped: list[dict] = []
