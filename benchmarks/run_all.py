@@ -16,6 +16,7 @@ Each benchmark runs in its own process (clean peak-memory numbers) and states it
                vs the full-decode + full-size undistort + INTER_AREA path it replaced
   policy       held-out planning: past-only / patch / triplane / Flex tokens, same policy (time vs patch tokens)
   physical_ai_av  PhysicalAI-AV ingest (7 cameras, 1920x1080 H.264, JPEG q95) vs PyAV decoding the same MP4s
+  lidar_depth  a LiDAR depth label per camera (real DGP / nuScenes sweeps, real sizes) vs decoding its JPEG
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ BENCHES = {
     "dataloader": (["dataloader.py"], ["--quick"]),
     "policy": (["policy.py"], ["--quick"]),
     "physical_ai_av": (["physical_ai_av_ingest.py"], ["--quick"]),
+    "lidar_depth": (["lidar_depth.py"], ["--repeats", "1"]),
 }
 
 
