@@ -19,6 +19,7 @@ Each benchmark runs in its own process (clean peak-memory numbers) and states it
   fit_busy     cpu-small fit steps/s quiet and beside a spinning process, one thread per core (before issue 22)
                vs fit's default choice now; full runs only (four fit processes: 20-55 s even at --quick size)
   physical_ai_av  PhysicalAI-AV ingest (7 cameras, 1920x1080 H.264, JPEG q95) vs PyAV decoding the same MP4s
+  lidar_depth  a LiDAR depth label per camera (real DGP / nuScenes sweeps, real sizes) vs decoding its JPEG
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ BENCHES = {
     "budget_replan": (["budget_replan.py"], ["--quick"]),
     "fit_busy": (["fit_busy.py"], None),  # None: not part of --quick (the suite runs --quick)
     "physical_ai_av": (["physical_ai_av_ingest.py"], ["--quick"]),
+    "lidar_depth": (["lidar_depth.py"], ["--repeats", "1"]),
 }
 
 
