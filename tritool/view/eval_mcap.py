@@ -10,13 +10,13 @@ Per evaluated frame and camera, three Foxglove `CompressedImage` topics (PNG, lo
 with `/<camera>/camera_info` (`CameraCalibration`: the pinhole K of that size, no distortion, so one calibration
 is true for all three), `/tf_static` (vehicle <- each `<camera>_optical_frame`, its T_ego_cam) and `/tf`
 (world <- vehicle at the frame's and each image's stamp), written by the project's MCAP writer
-(`tritool.data.synthetic.write_mcap`: `frame_events`, `McapOut`), so Foxglove's 3D panel places every image in
+(`tritool.synthetic.write_mcap`: `frame_events`, `McapOut`), so Foxglove's 3D panel places every image in
 its camera frustum. The pose at an image's stamp is the one the model rendered from:
 T_world_ego(frame) @ T_ref_cam @ inv(T_ego_cam), which is the image's own ego pose under motion compensation
 and the frame's without it.
 
 The recon and error channels carry `tritool.derived_from` = their camera's image topic in their channel
-metadata, so `tritool ingest` of the file takes exactly the evaluated cameras (mcap_topics.DERIVED_FROM_KEY).
+metadata, so `tritool ingest` of the file takes exactly the evaluated cameras (mcap/topics.py DERIVED_FROM_KEY).
 
 eval-recon may render a frame several times (camera sets x resolutions); the log holds one rendering per
 frame: the largest camera set (first of equals), at its largest resolution (first of equals). The file's
@@ -36,8 +36,8 @@ from tritool.atomic import atomic_path
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import encode_png
 from tritool.data.shards import ShardSet
-from tritool.data.sources.mcap_topics import DERIVED_FROM_KEY
-from tritool.data.synthetic.write_mcap import McapLayout, McapOut, frame_events, image_event, static_tf_event
+from tritool.data.sources.mcap.topics import DERIVED_FROM_KEY
+from tritool.synthetic.write_mcap import McapLayout, McapOut, frame_events, image_event, static_tf_event
 from tritool.geometry.se3 import invert_T
 from tritool.metrics.report import ERROR_GAIN, abs_error_u8, to_u8
 
