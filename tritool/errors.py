@@ -17,6 +17,9 @@ class TritoolError(Exception):
         self.where = None if where is None else str(where)
         super().__init__(self.one_line())
 
+    def __reduce__(self):  # pickled (pool processes, Ray tasks) with its message and where, not one_line()
+        return type(self), (self.message, self.where)
+
     def one_line(self) -> str:
         text = " ".join(str(self.message).split())
         return f"{self.where}: {text}" if self.where else text

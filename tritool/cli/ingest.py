@@ -34,6 +34,11 @@ def ingest_cmd(
     max_image_pixels: int = typer.Option(64_000_000, help="Images (and depth PNGs) with more pixels are refused."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo units that --out holds from other inputs or "
                                    "options (default: refuse, naming the option that differs)."),
+    engine: str = typer.Option("local", help="local (this machine, --workers processes) | ray (one Ray task per "
+                               "unit; needs pip install 'tritool[ray]')."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="--engine ray: auto (the cluster this "
+                                              "node joined), ray://HOST:10001, or none (a local cluster)."),
+    cpus_per_unit: float = typer.Option(1.0, "--cpus-per-unit", help="--engine ray: CPUs reserved per unit."),
 ):
     """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
     from tritool.data.ingest import IngestOptions, ingest, parse_part
@@ -65,6 +70,9 @@ def ingest_cmd(
             val_scenes=split_list(val_scenes),
             max_image_pixels=max_image_pixels,
             overwrite=overwrite,
+            engine=engine,
+            ray_address=ray_address,
+            cpus_per_unit=cpus_per_unit,
         )
         with progress() as bar:
             task = bar.add_task("ingest", total=None, info="")

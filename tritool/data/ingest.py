@@ -12,6 +12,8 @@ fails at once) and must be new, empty, or a tritool shards folder.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import json
 import multiprocessing
@@ -23,13 +25,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from tritool.atomic import lock_folder
+from tritool.atomic import lock_folder, remove_stale_tmp
 from tritool.data.frame import Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION
 from tritool.data.shards import (
     DEFAULT_MAX_SHARD_BYTES,
     MANIFEST,
+    PARTS,
     ShardSet,
     ShardWriter,
     StaleOutput,
@@ -64,9 +67,13 @@ class IngestOptions:
     val_scenes: list[str] | None = None
     max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS  # larger images (and depth PNGs) are bad records
     overwrite: bool = False  # redo units whose part record another run (other inputs/options) made
+    engine: str = "local"  # local: this machine's processes (--workers) | ray: one Ray task per unit
+    ray_address: str | None = None  # --engine ray: None starts a local cluster; "auto"; "ray://host:10001"
+    cpus_per_unit: float = 1.0  # --engine ray: CPUs Ray reserves for each unit's task
     command: str = field(default_factory=lambda: shlex.join(["tritool", *sys.argv[1:]]))
 
     def __post_init__(self):  # refused before any output, naming the CLI option
+        check_engine(self.engine, self.cpus_per_unit, "--cpus-per-unit")
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
             raise TritoolError(f"--workers must be 1 or more, got {self.workers!r}")
         if isinstance(self.max_shard_bytes, bool) or not isinstance(self.max_shard_bytes, int) \
@@ -76,6 +83,31 @@ class IngestOptions:
                 or self.max_image_pixels < 1:
             raise TritoolError(f"--max-image-pixels must be positive, got {self.max_image_pixels!r}")
         check_val_fraction(self.val_fraction)
+
+
+def check_engine(engine: str, cpus: float = 1.0, cpus_option: str = "--cpus-per-unit") -> None:
+    """--engine local | ray (Ray installed: tritool.ray.require_ray), refused before any output."""
+    if engine not in ("local", "ray"):
+        raise TritoolError(f"--engine must be local or ray, got {engine!r}")
+    if isinstance(cpus, bool) or not isinstance(cpus, (int, float)) or not cpus > 0:
+        raise TritoolError(f"{cpus_option} must be a positive number of CPUs, got {cpus!r}")
+    if engine == "ray":
+        from tritool.ray import require_ray
+
+        require_ray()
+
+
+@contextlib.contextmanager
+def unit_runner(opts: IngestOptions):
+    """run_units, or with --engine ray its Ray twin (tritool.ray.runner.run_units_as_tasks: the same unit
+    function, one task per unit) inside a Ray session for the command."""
+    if opts.engine == "local":
+        yield run_units
+        return
+    from tritool.ray.runner import ray_session, run_units_as_tasks
+
+    with ray_session(opts.ray_address):
+        yield functools.partial(run_units_as_tasks, num_cpus=opts.cpus_per_unit)
 
 
 def run_fingerprint(source: Source, opts: IngestOptions) -> dict:
@@ -243,7 +275,13 @@ def _set_worker_shared(shared) -> None:
 
 
 def _call_with_shared(worker: Callable, args):
-    return _resolved(worker(_WORKER_SHARED, args))  # a pool process hands back a finished record
+    return run_unit(worker, _WORKER_SHARED, args)  # a pool process hands back a finished record
+
+
+def run_unit(worker: Callable, shared, args) -> dict:
+    """One unit to its finished part record: what a pool process of run_units, a Ray task and a Ray actor
+    (tritool.ray.runner) run on each unit, and, pipelined, what run_units runs in this process."""
+    return _resolved(worker(shared, args))
 
 
 def _resolved(record):
@@ -253,6 +291,21 @@ def _resolved(record):
 # Units that may still be finishing (last writes, fsync, part record) while the next is read. One hid the
 # last writes but not the fsync of one-frame units (40 of them: 0.13 s against 0.10 s with two, A/B).
 UNITS_BEHIND = 2
+
+
+def finished_units(units: list[Unit], finished: Callable, progress=None) -> tuple[dict[str, dict], list[Unit]]:
+    """(records of the units `finished` says are done, the units still to do); reports the skipped count."""
+    records: dict[str, dict] = {}
+    todo = []
+    for u in units:
+        rec = finished(u)
+        if rec is not None:
+            records[u.id] = rec
+        else:
+            todo.append(u)
+    if progress:
+        progress("skip", len(records), len(units))
+    return records, todo
 
 
 def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_args: Callable, workers: int,
@@ -267,17 +320,8 @@ def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_ar
     pool's initializer, and stays warm for all the units that process runs. `start_method` "spawn" is for
     work that runs torch: a process forked after torch's OpenMP threads ran can deadlock in its first
     parallel op (measured: export-tokens --workers 2 hung with fork)."""
-    records: dict[str, dict] = {}
-    todo = []
-    for u in units:
-        rec = finished(u)
-        if rec is not None:
-            records[u.id] = rec
-        else:
-            todo.append(u)
+    records, todo = finished_units(units, finished, progress)
     done = len(records)
-    if progress:
-        progress("skip", done, len(units))
     if workers <= 1 or len(todo) <= 1:
         in_flight: list[tuple[Unit, object]] = []  # the unit just read, and up to UNITS_BEHIND finishing
         try:
@@ -324,19 +368,22 @@ def ingest(
             require_utf8(name, f"name '{printable(name)}'", u.files[0] if u.files else source.path)
     mine = select_part(units, opts.part)
     run = run_fingerprint(source, opts)
-    with output_folder(out_dir, MANIFEST, FORMAT_NAME):
+    with unit_runner(opts) as runner, output_folder(out_dir, MANIFEST, FORMAT_NAME):
         # Finished units keep their part records if this fails (a rerun resumes); nothing else is left.
         check_other_parts(out_dir, {u.id for u in mine}, run, opts.overwrite)
         earlier = earlier_records(source, out_dir, units, {u.id for u in mine}, run, opts.overwrite)
         check_val_scenes(opts.val_scenes, mine, earlier, source.path)
         fingerprints = {u.id: unit_fingerprint(source, u, opts, run) for u in mine}
-        records = run_units(mine, lambda u: read_part(out_dir, u.id, fingerprint=fingerprints[u.id],
-                                                      overwrite=opts.overwrite),
-                            _ingest_unit_worker,
-                            lambda u: (u, out_dir, opts.skip_bad, opts.max_shard_bytes, opts.workers <= 1,
-                                       fingerprints[u.id], opts.max_image_pixels),
-                            opts.workers, progress,
-                            shared=source)
+        # A Ray task fsyncs its own shards before its part record, as one local process does: on a shared
+        # file system the driver's fsync would not flush another node's writes.
+        records = runner(mine, lambda u: read_part(out_dir, u.id, fingerprint=fingerprints[u.id],
+                                                   overwrite=opts.overwrite),
+                         _ingest_unit_worker,
+                         lambda u: (u, out_dir, opts.skip_bad, opts.max_shard_bytes,
+                                    opts.workers <= 1 or opts.engine == "ray", fingerprints[u.id],
+                                    opts.max_image_pixels),
+                         opts.workers, progress,
+                         shared=source)
         return _finish_ingest(source, out_dir, opts, mine, records, earlier)
 
 
@@ -400,6 +447,9 @@ def check_val_scenes(val_scenes: list[str] | None, units: list[Unit], earlier: l
 def _finish_ingest(source: Source, out_dir: Path, opts: IngestOptions, mine: list[Unit], records: dict,
                    earlier: list[dict] = ()) -> dict:
     parts = [records[u.id] for u in mine]
+    # Every unit is done, so no one writes here now: a temp file left is a killed try's (a Ray task retried).
+    remove_stale_tmp(out_dir)
+    remove_stale_tmp(out_dir / PARTS)
     # Everything the manifest names reaches the disk before the manifest does (earlier runs synced theirs).
     sync_files([out_dir / s["file"] for p in parts for s in p["shards"]] + [part_path(out_dir, u.id) for u in mine])
     parts += list(earlier)
