@@ -64,7 +64,7 @@ def export_cmd(
     traj_tolerance_ms: Optional[float] = typer.Option(
         None, "--traj-tolerance-ms", help="Longest gap between frames that a waypoint is interpolated across "
         "(default: 2.5x each scene's median frame interval); beyond it the waypoint is invalid."),
-    workers: int = typer.Option(1, help="Processes, one scene each."),
+    workers: int = typer.Option(1, help="Processes (with --engine ray: Ray actors), one scene each."),
     loader_workers: Optional[int] = typer.Option(None, "--loader-workers", help="DataLoader processes decoding "
                                                  "frames inside each (default: min(4, cores - 1); 0 with --workers > 1)."),
     max_image_pixels: int = typer.Option(64_000_000, "--max-image-pixels",
@@ -75,6 +75,12 @@ def export_cmd(
                                    "manifest records (done once per shard before its first read)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo scenes that --out holds from another checkpoint, "
                                    "data or options (default: refuse, naming the option that differs)."),
+    engine: str = typer.Option("local", help="local (this machine's processes) | ray (a pool of --workers Ray "
+                               "actors, each loading the checkpoint once; needs pip install 'tritool[ray]')."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="--engine ray: auto (the cluster this "
+                                              "node joined), ray://HOST:10001, or none (a local cluster)."),
+    gpus_per_actor: float = typer.Option(0.0, "--gpus-per-actor", help="--engine ray: GPUs per actor "
+                                         "(with --device cuda)."),
 ):
     """Encode every frame into a triplane and write token shards + tokens_manifest.json."""
     from tritool.data.ingest import parse_part
@@ -85,7 +91,8 @@ def export_cmd(
                              split=split, past_s=past_s, future_s=future_s, traj_rate_hz=traj_rate,
                              traj_tolerance_ms=traj_tolerance_ms, workers=workers, part=parse_part(part),
                              device=device, verify=not no_verify, overwrite=overwrite,
-                             loader_workers=loader_workers, max_image_pixels=max_image_pixels)
+                             loader_workers=loader_workers, max_image_pixels=max_image_pixels, engine=engine,
+                             ray_address=ray_address, gpus_per_actor=gpus_per_actor)
         with progress() as bar:
             task = bar.add_task("export", total=None, info="")
             m = export_tokens(run_dir, data, out_dir, opts,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import shlex
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -17,11 +17,11 @@ import pyarrow as pa
 import torch
 
 from tritool import __version__
-from tritool.atomic import write_json_atomic
+from tritool.atomic import remove_stale_tmp, write_json_atomic
 from tritool.data.dataset import frame_loader, resolve_cameras
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
-from tritool.data.shards import (ShardSet, ShardWriter, check_other_parts, manifest_hash, read_part, sha256_file,
-                                 write_part, writes_output_folder)
+from tritool.data.shards import (PARTS, ShardSet, ShardWriter, check_other_parts, manifest_hash, read_part,
+                                 sha256_file, write_part, writes_output_folder)
 from tritool.errors import TritoolError
 from tritool.tokens.budget import PLANES
 from tritool.tokens.patchify import TokenLayout, patchify_plane, patchify_triplane
@@ -52,11 +52,22 @@ class ExportOptions:
     device: str = "cpu"
     verify: bool = True  # source shards against their manifest's sha256 (--no-verify: not)
     overwrite: bool = False  # redo scenes whose part record another export (other options) made
+    engine: str = "local"  # local: this machine's processes (--workers) | ray: a pool of --workers Ray actors
+    ray_address: str | None = None  # --engine ray: None starts a local cluster; "auto"; "ray://host:10001"
+    gpus_per_actor: float = 0.0  # --engine ray: GPUs each actor holds (then --device cuda)
     command: str = field(default_factory=lambda: shlex.join(["tritool", *sys.argv[1:]]))
 
     def __post_init__(self):  # refused before any output, naming the CLI option
+        from tritool.data.ingest import check_engine
+
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
             raise TritoolError(f"--workers must be 1 or more scene processes, got {self.workers!r}")
+        if isinstance(self.gpus_per_actor, bool) or not isinstance(self.gpus_per_actor, (int, float)) \
+                or not self.gpus_per_actor >= 0:
+            raise TritoolError(f"--gpus-per-actor must be 0 or more, got {self.gpus_per_actor!r}")
+        if self.gpus_per_actor > 0 and (self.engine != "ray" or not str(self.device).startswith("cuda")):
+            raise TritoolError("--gpus-per-actor is for --engine ray with --device cuda")
+        check_engine(self.engine)
         if self.loader_workers is not None and self.loader_workers < 0:
             raise TritoolError(f"--loader-workers {self.loader_workers}: must be 0 or more")
         if self.max_image_pixels is not None and self.max_image_pixels < 1:
@@ -64,7 +75,8 @@ class ExportOptions:
 
 
 # ExportOptions fields that choose which scenes, where, or how fast, not what a token row holds.
-_NOT_IN_FINGERPRINT = ("split", "workers", "part", "device", "verify", "overwrite", "command")
+_NOT_IN_FINGERPRINT = ("split", "workers", "part", "device", "verify", "overwrite", "command", "engine", "ray_address",
+                       "gpus_per_actor")
 
 
 def export_fingerprint(opts: ExportOptions, cams: list[str], traj: TrajectorySpec, checkpoint_sha256: str,
@@ -234,6 +246,19 @@ def _export_worker(model_and_cfg, args):
     return export_scene(*model_and_cfg, *args)
 
 
+def _actor_model(checkpoint: str, checkpoint_sha256: str, threads: int):
+    """An export actor's (model, cfg), loaded once per actor from the checkpoint file (weights_only, as
+    load_run always loads), with torch's thread count pinned to the local run's: the token bytes depend on
+    it. The file must still be the one the driver fingerprinted."""
+    from tritool.engine.checkpoint import load_run
+
+    torch.set_num_threads(threads)
+    if sha256_file(Path(checkpoint)) != checkpoint_sha256:
+        raise TritoolError("checkpoint changed since this export started (its sha256 differs)", checkpoint)
+    run = load_run(checkpoint, "cpu")
+    return run.model, run.cfg
+
+
 @writes_output_folder("out_dir", TOKENS_MANIFEST, TOKENS_FORMAT)  # checked, locked, stale temp files removed
 def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
                   progress: Callable[[str, int, int], None] | None = None) -> dict:
@@ -276,9 +301,23 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
                                f"frame {refs[k].frame_index} at {stamps[k]} ns (timestamps must increase)", data)
         rates[s] = frame_rate_hz(stamps)
         tolerances[s] = default_tolerance_ns(stamps) if traj.tolerance_ns is None else traj.tolerance_ns
-    records = run_units(units, lambda u: _finished(out_dir, u.id, traj, fingerprint, opts.overwrite), _export_worker,
-                        lambda u: (data, u.id, out_dir, opts, traj, fingerprint), opts.workers, progress,
-                        shared=(model, cfg), start_method="spawn")  # model loaded once, sent once per process
+    finished = lambda u: _finished(out_dir, u.id, traj, fingerprint, opts.overwrite)  # noqa: E731
+    if opts.engine == "ray":  # --workers actors, each loading the checkpoint once; one scene at a time
+        from tritool.ray.runner import ray_session, run_units_on_actors
+
+        actor_opts = replace(opts, loader_workers=0 if opts.loader_workers is None else opts.loader_workers)
+        with ray_session(opts.ray_address):
+            records = run_units_on_actors(units, finished, _export_worker,
+                                          lambda u: (data, u.id, out_dir, actor_opts, traj, fingerprint),
+                                          opts.workers, progress, load=_actor_model,
+                                          load_args=(str(ckpt), ckpt_sha256, torch.get_num_threads()),
+                                          num_gpus=opts.gpus_per_actor)
+        remove_stale_tmp(out_dir)  # a killed actor's temp files (its scene was redone); no one writes here now
+        remove_stale_tmp(out_dir / PARTS)
+    else:
+        records = run_units(units, finished, _export_worker, lambda u: (data, u.id, out_dir, opts, traj, fingerprint),
+                            opts.workers, progress, shared=(model, cfg),
+                            start_method="spawn")  # model loaded once, sent once per process
     records.update(earlier)
     listed = [s for s in ds.scenes() if s in records]  # this export's scenes and the earlier ones, in data order
     shards = [s for scene in listed for s in records[scene]["shards"]]

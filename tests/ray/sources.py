@@ -1,0 +1,32 @@
+"""Sources for the Ray tests; a module of its own so that Ray's worker processes can import them."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+from tests.data.fixtures import FakeSource
+
+
+class KillOnceSource(FakeSource):
+    """FakeSource whose unit `kill_unit` kills its own worker process (SIGKILL: no cleanup runs) after
+    `kill_after` frames, the first time only (`marker` records the try); each try appends its pid to
+    `marker`."""
+
+    selection_options = FakeSource.selection_options + ("kill_unit", "kill_after", "marker")
+
+    def __init__(self, scenes=("a", "b", "c"), n=3, kill_unit="b", kill_after=2, marker="."):
+        super().__init__(scenes=scenes, n=n)
+        self.kill_unit, self.kill_after, self.marker = kill_unit, kill_after, marker
+
+    def frames(self, unit):
+        for i, frame in enumerate(super().frames(unit)):
+            if unit.id == self.kill_unit and i == self.kill_after:
+                marker = Path(self.marker)
+                first = not marker.exists()
+                with open(marker, "a") as f:
+                    f.write(f"{os.getpid()}\n")
+                if first:
+                    os.kill(os.getpid(), signal.SIGKILL)
+            yield frame
