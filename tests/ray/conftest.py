@@ -3,6 +3,7 @@ this 2-core machine, so every Ray test shares it (Ray's testing tips: fixed reso
 
 from __future__ import annotations
 
+import logging
 import os
 
 import pytest
@@ -29,5 +30,7 @@ def ray_cluster():
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=200 << 20,
              logging_level="warning")
     ray.data.DataContext.get_current().enable_progress_bars = False
+    for name in ("ray", "ray.data"):  # Ray Data logs every pipeline's plan and metrics at INFO / DEBUG
+        logging.getLogger(name).setLevel(logging.WARNING)
     yield ray
     ray.shutdown()

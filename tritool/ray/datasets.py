@@ -119,7 +119,8 @@ def read_shards(path: str | Path, split: str = "all", columns: Sequence[str] | N
                 block_bytes: int = DEFAULT_BLOCK_BYTES):
     """A tritool shards folder as a Ray Dataset: one row per frame, the frame shard schema
     (tritool.data.schema.FRAME_SCHEMA: scene, frame_index, timestamp_ns, T_world_ego, cameras[...]) or its
-    `columns`; the frames of `split` (all | train | val, as the manifest assigns scenes) in manifest order.
+    `columns`; the frames of `split` (all | train | val, as the manifest assigns scenes), in Ray Data's order
+    (not the manifest's unless DataContext.get_current().execution_options.preserve_order is set).
     verify: each shard's sha256 against its manifest before its first read (in its read task)."""
     from tritool.data.schema import FRAME_SCHEMA
     from tritool.data.shards import ShardSet
