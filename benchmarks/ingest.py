@@ -1,6 +1,7 @@
 """Ingest throughput against `cp` of the same source files, measured in the same run (issue 3).
 
     python benchmarks/ingest.py [--copies 8] [--out result.json] [--quick]
+    python benchmarks/ingest.py --engine ray [--copies 8] [--ray-cpus 2] [--out result.json]
 
 Builds a larger nuScenes layout by writing the bundled synthetic scenes (or `--real` ones) `--copies` times
 under new scene names, every copy's images shifted and re-encoded (`_distinct`), and the same frames as MCAP
@@ -11,6 +12,13 @@ so both read from memory; both timings end with `sync`, so both include getting 
 (ingest itself fsyncs its shards and part records before writing the manifest). Target ratio to cp: >= 0.5.
 The report carries the 1-minute load average before and after: on a shared machine, ingest (CPU: hashing,
 validation) suffers from other jobs more than cp (I/O) does.
+
+--engine ray (issue 25) compares `ingest --engine ray` (one Ray task per unit on a local cluster of --ray-cpus
+CPUs, started once, outside the timings) with `--workers N` (N = --ray-cpus) on the same files in the same
+run, alternating them per repeat: the ratio is the Ray engine's overhead per unit, as this machine has no
+more cores to gain. It also times Ray's scheduling cost alone (no-op tasks with the ingest task's options,
+submitted in one go) and `--workers 1` (the per-core rate), from which it works out, on paper, a fleet:
+--fleet-logs logs of --fleet-log-gb each on --fleet-nodes nodes of --fleet-cores cores.
 """
 
 from __future__ import annotations
@@ -56,13 +64,13 @@ def _time_cp(src: Path, dst: Path) -> float:
     return time.perf_counter() - t0
 
 
-def _time_ingest(src: Path, out: Path, fmt: str, workers: int) -> float:
+def _time_ingest(src: Path, out: Path, fmt: str, workers: int, engine: str = "local") -> float:
     from tritool.data.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
 
     _warm(_files(src))
     t0 = time.perf_counter()
-    ingest(open_source(src, fmt), out, IngestOptions(workers=workers, command="bench"))
+    ingest(open_source(src, fmt), out, IngestOptions(workers=workers, command="bench", engine=engine))
     subprocess.run(["sync"], check=False)
     return time.perf_counter() - t0
 
@@ -154,6 +162,69 @@ def build_sources(tmp: Path, copies: int, real: Path | None = None, frames_per_s
     return nus, mc
 
 
+def _noop_unit(x):
+    return x
+
+
+def ray_comparison(a, tmp: Path, nus: Path, mc: Path) -> dict:
+    """--engine ray against --workers N on the same files, the scheduling cost alone, and the fleet on paper."""
+    import ray
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
+    t0 = time.perf_counter()
+    ray.init(num_cpus=a.ray_cpus, include_dashboard=False, log_to_driver=False, logging_level="warning")
+    init_s = time.perf_counter() - t0
+    try:
+        noop = ray.remote(_noop_unit).options(num_cpus=1, max_retries=3, retry_exceptions=False)
+        ray.get([noop.remote(i) for i in range(2 * a.ray_cpus)])  # workers started: not part of the per-task cost
+        t0 = time.perf_counter()
+        ray.get([noop.remote(i) for i in range(200)])
+        per_task_ms = (time.perf_counter() - t0) / 200 * 1e3
+        # The first ingest on fresh workers also pays their imports (tritool, cv2, pyarrow) and the source's
+        # deserialization: timed apart, as what each `tritool ingest --engine ray` pays once after init.
+        cold_s = _time_ingest(mc, tmp / "shards-cold", "mcap", 1, "ray")
+        shutil.rmtree(tmp / "shards-cold")
+        results = []
+        for fmt, src in (("nuscenes", nus), ("mcap", mc)):
+            from tritool.data.sources import open_source
+
+            units = len(open_source(src, fmt).units())
+            mb = sum(p.stat().st_size for p in _files(src)) / 1e6
+            times = {"local_1": [], f"local_{a.ray_cpus}": [], "ray": []}
+            for rep in range(a.repeats):
+                for key, workers, engine in (("local_1", 1, "local"), (f"local_{a.ray_cpus}", a.ray_cpus, "local"),
+                                             ("ray", 1, "ray")):
+                    out = tmp / f"shards-{fmt}-{key}-{rep}"
+                    times[key].append(_time_ingest(src, out, fmt, workers, engine))
+                    shutil.rmtree(out)
+            med = {k: statistics.median(v) for k, v in times.items()}
+            local_n = med[f"local_{a.ray_cpus}"]
+            results.append({"format": fmt, "units": units, "source_mb": mb, "repeats": a.repeats,
+                            "ray_s": med["ray"], f"workers_{a.ray_cpus}_s": local_n, "workers_1_s": med["local_1"],
+                            "all_s": times,
+                            "ray_throughput_ratio": local_n / med["ray"],  # 1.0 = as fast as --workers N
+                            "ray_overhead_per_unit_ms": (med["ray"] - local_n) / units * 1e3,
+                            "per_core_mb_s": mb / med["local_1"], "per_core_s_per_unit": med["local_1"] / units})
+    finally:
+        ray.shutdown()
+    mcap = next(r for r in results if r["format"] == "mcap")
+    fleet_mb = a.fleet_logs * a.fleet_log_gb * 1e3
+    cores = a.fleet_nodes * a.fleet_cores
+    compute_h = fleet_mb / (mcap["per_core_mb_s"] * mcap["ray_throughput_ratio"] * cores) / 3600
+    on_paper = {
+        "logs": a.fleet_logs, "log_gb": a.fleet_log_gb, "nodes": a.fleet_nodes, "cores_per_node": a.fleet_cores,
+        "rate_used": "MCAP per-core MB/s (--workers 1) x the Ray throughput ratio measured here, every core busy",
+        "hours": compute_h,
+        "scheduling_s": a.fleet_logs * per_task_ms / 1e3,
+        "aggregate_write_mb_s": fleet_mb / (compute_h * 3600),
+        "assumes": "one log = one unit (a task per log), logs >> cores so no straggler tail counted; the shared "
+                   "file system takes the aggregate write rate; per-core rate of this 2-core box",
+    }
+    return {"ray_init_s": init_s, "ray_first_ingest_s": cold_s, "ray_cpus": a.ray_cpus, "ray_noop_task_ms": per_task_ms, "results": results,
+            "fleet_on_paper": on_paper}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--copies", type=int, default=8)
@@ -165,6 +236,13 @@ def main(argv=None) -> dict:
                          "1600x900 JPEGs of ~150 kB, where per-file overhead matters less)")
     ap.add_argument("--frames-per-scene", type=int, default=1,
                     help="group the copies into scenes (units) of this many frames (real scenes hold ~40)")
+    ap.add_argument("--engine", choices=("local", "ray"), default="local",
+                    help="ray: ingest --engine ray against --workers N instead of cp (issue 25)")
+    ap.add_argument("--ray-cpus", type=int, default=2, help="--engine ray: the local cluster's CPUs (= N)")
+    ap.add_argument("--fleet-logs", type=int, default=1000)
+    ap.add_argument("--fleet-log-gb", type=float, default=10.0, help="e.g. ~20 min of 7 cameras at 10 Hz")
+    ap.add_argument("--fleet-nodes", type=int, default=100)
+    ap.add_argument("--fleet-cores", type=int, default=32)
     a = ap.parse_args(argv)
     copies = 1 if a.quick else a.copies
     if a.quick:
@@ -174,6 +252,23 @@ def main(argv=None) -> dict:
     with tempfile.TemporaryDirectory(dir=ROOT / "runs" if (ROOT / "runs").exists() else None) as t:
         tmp = Path(t)
         nus, mc = build_sources(tmp, copies, a.real, a.frames_per_scene)
+        if a.engine == "ray":
+            report = {"benchmark": "ingest --engine ray", "baseline": f"--workers {a.ray_cpus}, same files, same run",
+                      "copies": copies, "frames_per_scene": a.frames_per_scene, "cpus": os.cpu_count(),
+                      **ray_comparison(a, tmp, nus, mc)}
+            report["load_avg_1m"] = {"before": load_before, "after": _loadavg()}
+            for r in report["results"]:
+                print(f"{r['format']:9s} {r['units']} units {r['source_mb']:.1f} MB  ray {r['ray_s']:.2f} s  "
+                      f"workers={a.ray_cpus} {r[f'workers_{a.ray_cpus}_s']:.2f} s  ratio {r['ray_throughput_ratio']:.2f}  "
+                      f"overhead {r['ray_overhead_per_unit_ms']:.1f} ms/unit  per core {r['per_core_mb_s']:.1f} MB/s")
+            f = report["fleet_on_paper"]
+            print(f"ray no-op task {report['ray_noop_task_ms']:.2f} ms, init {report['ray_init_s']:.1f} s, first ingest "
+                  f"(cold workers) {report['ray_first_ingest_s']:.2f} s; "
+                  f"{f['logs']} logs x {f['log_gb']:g} GB on {f['nodes']} x {f['cores_per_node']} cores: "
+                  f"{f['hours']:.1f} h, {f['aggregate_write_mb_s'] / 1e3:.1f} GB/s written")
+            if a.out:
+                a.out.write_text(json.dumps(report, indent=2))
+            return report
         for fmt, src in (("nuscenes", nus), ("mcap", mc)):
             mb = sum(p.stat().st_size for p in _files(src)) / 1e6
             for workers in (1, 2):
