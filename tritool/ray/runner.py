@@ -105,7 +105,10 @@ def unit_error(unit_id: str, e: Exception) -> TritoolError:
 def _collect_one(ray, pending: dict, records: dict, total: int, progress, idle: list | None = None) -> None:
     """Wait for one or more of the pending units (ObjectRef -> (unit, its actor or None)); their records go
     into `records`, their actors back to `idle`; progress per unit."""
-    ready, _ = ray.wait(list(pending), num_returns=1)
+    refs = list(pending)
+    ready, rest = ray.wait(refs, num_returns=1)
+    if rest:  # and every other one already done: one pass over the refs per wake-up, not per unit
+        ready += ray.wait(rest, num_returns=len(rest), timeout=0)[0]
     for ref in ready:
         unit, actor = pending.pop(ref)
         try:
