@@ -1,7 +1,8 @@
 """The ingest engine: a Source's units -> shards + part records -> manifest (written last).
 
 Resumable (finished units are skipped), parallel over units (--workers), partitionable (--part K/N
-takes every N-th unit, so N machines share one dataset; `merge_manifests` joins them).
+takes every N-th unit, so N machines share one dataset; `merge_manifests` joins them), or spread over a Ray
+cluster (--engine ray: each unit a Ray task running the same `run_unit`, tritool/ray/runner.py).
 
 A rerun reuses a unit only if its part record's fingerprint (unit_fingerprint: the unit's source files'
 sizes and modification times, the source's format, path and options, every ingest option that changes
