@@ -18,3 +18,11 @@ def test_engine_ray_without_ray_names_the_extra(monkeypatch, repo_root, tmp_path
     lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert lines == ["error: --engine ray needs Ray, an optional extra: pip install 'tritool[ray]' (missing: ray)"]
     assert not out.exists()
+
+
+def test_cluster_address_needs_absolute_paths(tmp_path):
+    """On a cluster the workers do not run in this folder: relative paths are refused before anything starts."""
+    r = CliRunner().invoke(app, ["ingest", "sample_data/nuscenes", "--out", str(tmp_path / "o"), "--engine", "ray",
+                                 "--ray-address", "auto"])
+    assert r.exit_code == 2 and "give absolute paths" in r.output and "SOURCE sample_data/nuscenes" in r.output
+    assert not (tmp_path / "o").exists()

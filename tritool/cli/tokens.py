@@ -87,6 +87,10 @@ def export_cmd(
     from tritool.tokens.export import ExportOptions, export_tokens
 
     with user_errors():
+        if engine == "ray":
+            from tritool.ray.runner import require_absolute
+
+            require_absolute(ray_address, RUN=run_dir, **{"--data": data, "--out": out_dir})
         opts = ExportOptions(patch=_triple(patch, "--patch"), halfplane=halfplane, mode=mode, dtype=dtype, cams=cams,
                              split=split, past_s=past_s, future_s=future_s, traj_rate_hz=traj_rate,
                              traj_tolerance_ms=traj_tolerance_ms, workers=workers, part=parse_part(part),

@@ -52,6 +52,17 @@ def ray_session(address: str | None = None) -> Iterator[object]:
         ray.shutdown()
 
 
+def require_absolute(address: str | None, **paths) -> None:
+    """On a cluster (--ray-address given) the workers do not run in this folder: a relative path would name
+    another folder there (or none). A local cluster's workers share the driver's working folder."""
+    if address is None:
+        return
+    relative = [f"{name} {p}" for name, p in paths.items() if p is not None and not os.path.isabs(str(p))]
+    if relative:
+        raise TritoolError(f"--ray-address {address}: give absolute paths (the cluster's workers do not run in this "
+                           f"folder): {', '.join(relative)}")
+
+
 # Per Ray worker process: the shared object (the source, with its tables read) of the latest run, deserialized
 # once per process instead of once per task, as run_units' pool initializer does for its processes.
 _SHARED: dict[str, object] = {}
