@@ -1,5 +1,6 @@
-"""One real local Ray cluster for the whole session (`ray.init(num_cpus=2)`): starting one costs ~5-9 s on
-this 2-core machine, so every Ray test shares it (Ray's testing tips: fixed resources, a shared cluster)."""
+"""One real local Ray cluster for the tests of this folder (`ray.init(num_cpus=2)`): starting one costs ~5-9 s on
+this 2-core machine, so every Ray test shares it (Ray's testing tips: fixed resources, a shared cluster). Package
+scope: it is shut down once tests/ray is done, not left running beside the rest of the suite."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def ray_cluster():
     """The `ray` module with a local cluster of 2 CPUs started. Without Ray installed these tests skip, unless
     TRITOOL_REQUIRE_RAY=1 (make test sets it, having installed the extra), where that is a failure."""
