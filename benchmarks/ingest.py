@@ -17,8 +17,9 @@ validation) suffers from other jobs more than cp (I/O) does.
 CPUs, started once, outside the timings) with `--workers N` (N = --ray-cpus) on the same files in the same
 run, alternating them per repeat: the ratio is the Ray engine's overhead per unit, as this machine has no
 more cores to gain. It also times Ray's scheduling cost alone (no-op tasks with the ingest task's options,
-submitted in one go) and `--workers 1` (the per-core rate), from which it works out, on paper, a fleet:
---fleet-logs logs of --fleet-log-gb each on --fleet-nodes nodes of --fleet-cores cores.
+submitted in one go) and `--workers 1` (one ingest process's rate; it keeps ~2 cores busy), from which it works
+out, on paper, a fleet: --fleet-logs logs of --fleet-log-gb each on --fleet-nodes nodes of --fleet-cores cores,
+one log per task of --fleet-cpus-per-unit CPUs.
 """
 
 from __future__ import annotations
@@ -205,21 +206,26 @@ def ray_comparison(a, tmp: Path, nus: Path, mc: Path) -> dict:
                             "all_s": times,
                             "ray_throughput_ratio": local_n / med["ray"],  # 1.0 = as fast as --workers N
                             "ray_overhead_per_unit_ms": (med["ray"] - local_n) / units * 1e3,
-                            "per_core_mb_s": mb / med["local_1"], "per_core_s_per_unit": med["local_1"] / units})
+                            # one --workers 1 process: it keeps ~2 cores busy (adapter + writer thread)
+                            "per_process_mb_s": mb / med["local_1"], "per_process_s_per_unit": med["local_1"] / units})
     finally:
         ray.shutdown()
     mcap = next(r for r in results if r["format"] == "mcap")
-    fleet_mb = a.fleet_logs * a.fleet_log_gb * 1e3
-    cores = a.fleet_nodes * a.fleet_cores
-    compute_h = fleet_mb / (mcap["per_core_mb_s"] * mcap["ray_throughput_ratio"] * cores) / 3600
+    # A fleet on paper: each log one unit (one task of --fleet-cpus-per-unit CPUs), run at the MCAP rate of one
+    # ingest process measured here times the Ray ratio measured here; as many at once as the cluster has slots.
+    slots = a.fleet_nodes * a.fleet_cores // a.fleet_cpus_per_unit
+    rate = mcap["per_process_mb_s"] * min(1.0, mcap["ray_throughput_ratio"])
+    log_s = a.fleet_log_gb * 1e3 / rate
+    waves = -(-a.fleet_logs // slots)
     on_paper = {
         "logs": a.fleet_logs, "log_gb": a.fleet_log_gb, "nodes": a.fleet_nodes, "cores_per_node": a.fleet_cores,
-        "rate_used": "MCAP per-core MB/s (--workers 1) x the Ray throughput ratio measured here, every core busy",
-        "hours": compute_h,
+        "cpus_per_unit": a.fleet_cpus_per_unit, "slots": slots, "waves": waves,
+        "unit_mb_s": rate, "rate_used": "MCAP MB/s of one ingest process here (--workers 1) x min(1, Ray ratio here)",
+        "hours": (waves * log_s + a.fleet_logs * per_task_ms / 1e3) / 3600,
         "scheduling_s": a.fleet_logs * per_task_ms / 1e3,
-        "aggregate_write_mb_s": fleet_mb / (compute_h * 3600),
-        "assumes": "one log = one unit (a task per log), logs >> cores so no straggler tail counted; the shared "
-                   "file system takes the aggregate write rate; per-core rate of this 2-core box",
+        "aggregate_write_mb_s": min(a.fleet_logs, slots) * rate,
+        "assumes": "one log = one unit: a wave takes as long as one log (no straggler spread counted); the shared "
+                   "file system sustains the aggregate write rate; this 2-core box's per-process rate",
     }
     return {"ray_init_s": init_s, "ray_first_ingest_s": cold_s, "ray_cpus": a.ray_cpus, "ray_noop_task_ms": per_task_ms, "results": results,
             "fleet_on_paper": on_paper}
@@ -243,6 +249,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--fleet-log-gb", type=float, default=10.0, help="e.g. ~20 min of 7 cameras at 10 Hz")
     ap.add_argument("--fleet-nodes", type=int, default=100)
     ap.add_argument("--fleet-cores", type=int, default=32)
+    ap.add_argument("--fleet-cpus-per-unit", type=int, default=2, help="one ingest process keeps ~2 cores busy")
     a = ap.parse_args(argv)
     copies = 1 if a.quick else a.copies
     if a.quick:
@@ -260,12 +267,13 @@ def main(argv=None) -> dict:
             for r in report["results"]:
                 print(f"{r['format']:9s} {r['units']} units {r['source_mb']:.1f} MB  ray {r['ray_s']:.2f} s  "
                       f"workers={a.ray_cpus} {r[f'workers_{a.ray_cpus}_s']:.2f} s  ratio {r['ray_throughput_ratio']:.2f}  "
-                      f"overhead {r['ray_overhead_per_unit_ms']:.1f} ms/unit  per core {r['per_core_mb_s']:.1f} MB/s")
+                      f"overhead {r['ray_overhead_per_unit_ms']:.1f} ms/unit  one process {r['per_process_mb_s']:.1f} MB/s")
             f = report["fleet_on_paper"]
             print(f"ray no-op task {report['ray_noop_task_ms']:.2f} ms, init {report['ray_init_s']:.1f} s, first ingest "
                   f"(cold workers) {report['ray_first_ingest_s']:.2f} s; "
-                  f"{f['logs']} logs x {f['log_gb']:g} GB on {f['nodes']} x {f['cores_per_node']} cores: "
-                  f"{f['hours']:.1f} h, {f['aggregate_write_mb_s'] / 1e3:.1f} GB/s written")
+                  f"{f['logs']} logs x {f['log_gb']:g} GB on {f['nodes']} x {f['cores_per_node']} cores "
+                  f"({f['slots']} units at once, {f['waves']} wave(s)): {f['hours']:.2f} h, "
+                  f"{f['aggregate_write_mb_s'] / 1e3:.1f} GB/s written")
             if a.out:
                 a.out.write_text(json.dumps(report, indent=2))
             return report
