@@ -227,7 +227,8 @@ def ray_comparison(a, tmp: Path, nus: Path, mc: Path) -> dict:
         "assumes": "one log = one unit: a wave takes as long as one log (no straggler spread counted); the shared "
                    "file system sustains the aggregate write rate; this 2-core box's per-process rate",
     }
-    return {"ray_init_s": init_s, "ray_first_ingest_s": cold_s, "ray_cpus": a.ray_cpus, "ray_noop_task_ms": per_task_ms, "results": results,
+    return {"ray_init_s": init_s, "ray_first_ingest_s": cold_s, "ray_cpus": a.ray_cpus, "ray_noop_task_ms": per_task_ms,
+            "results": results,
             "fleet_on_paper": on_paper}
 
 
@@ -266,8 +267,9 @@ def main(argv=None) -> dict:
             report["load_avg_1m"] = {"before": load_before, "after": _loadavg()}
             for r in report["results"]:
                 print(f"{r['format']:9s} {r['units']} units {r['source_mb']:.1f} MB  ray {r['ray_s']:.2f} s  "
-                      f"workers={a.ray_cpus} {r[f'workers_{a.ray_cpus}_s']:.2f} s  ratio {r['ray_throughput_ratio']:.2f}  "
-                      f"overhead {r['ray_overhead_per_unit_ms']:.1f} ms/unit  one process {r['per_process_mb_s']:.1f} MB/s")
+                      f"workers={a.ray_cpus} {r[f'workers_{a.ray_cpus}_s']:.2f} s  "
+                      f"ratio {r['ray_throughput_ratio']:.2f}  overhead {r['ray_overhead_per_unit_ms']:.1f} ms/unit  "
+                      f"one process {r['per_process_mb_s']:.1f} MB/s")
             f = report["fleet_on_paper"]
             print(f"ray no-op task {report['ray_noop_task_ms']:.2f} ms, init {report['ray_init_s']:.1f} s, first ingest "
                   f"(cold workers) {report['ray_first_ingest_s']:.2f} s; "

@@ -1,4 +1,4 @@
-"""Frame shards as a Ray Dataset feeding a training loop (README "Training at scale"; needs `pip install 'tritool[ray]'`).
+"""Frame shards as a Ray Dataset feeding a training loop (README "Training at scale"; `pip install 'tritool[ray]'`).
 
     python examples/ray_frames.py SHARDS [--hw 160x256] [--cams all] [--steps 20] [--address auto]
 
