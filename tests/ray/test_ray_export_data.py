@@ -113,3 +113,12 @@ def test_decode_frames_is_the_loaders_path(ray_cluster, run_and_shards):
         assert (row["scene"], row["frame_index"]) == (item["scene"], item["frame_index"])
     batches = list(frames.select_columns(["images", "K", "T_ego_cam"]).iter_torch_batches(batch_size=4))
     assert [tuple(b["images"].shape) for b in batches] == [(4, len(cams), 3, 8, 12)]
+
+
+def test_gpus_per_actor_beyond_the_cluster_is_refused(ray_cluster, run_and_shards, tmp_path):
+    """A num_gpus actor on a cluster without GPUs would wait forever, silently: one line instead, no output."""
+    run, shards = run_and_shards
+    r = CliRunner().invoke(app, ["export-tokens", str(run), "--data", str(shards), "--out", str(tmp_path / "t"),
+                                 "--patch", "4,4,2", "--engine", "ray", "--gpus-per-actor", "1", "--device", "cuda"])
+    assert r.exit_code == 2 and "--gpus-per-actor 1: the Ray cluster has 0 GPU(s)" in r.output, r.output
+    assert not (tmp_path / "t").exists()
