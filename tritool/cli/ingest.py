@@ -47,6 +47,11 @@ def ingest_cmd(
                                            "e.g. -O anchor_camera=CAM_FRONT_WIDE; repeat for several."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo units that --out holds from other inputs or "
                                    "options (default: refuse, naming the option that differs)."),
+    engine: str = typer.Option("local", help="local (this machine, --workers processes) | ray (one Ray task per "
+                               "unit; needs pip install 'tritool[ray]')."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="--engine ray: auto (the cluster this "
+                                              "node joined), ray://HOST:10001, or none (a local cluster)."),
+    cpus_per_unit: float = typer.Option(1.0, "--cpus-per-unit", help="--engine ray: CPUs reserved per unit."),
 ):
     """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
     from tritool.data.ingest import IngestOptions, ingest, parse_part
@@ -69,6 +74,10 @@ def ingest_cmd(
             if not sep or not name.strip():
                 raise TritoolError(f"--source-option must look like NAME=VALUE, got {kv!r}")
             given[name.strip()] = (value, f"--source-option {name.strip()}")
+        if engine == "ray":
+            from tritool.ray.runner import require_absolute
+
+            require_absolute(ray_address, SOURCE=source, **{"--out": out})
         src = open_source(source, format, {k: v for k, (v, _) in given.items()},
                           given_as={k: flag for k, (_, flag) in given.items()})
         if format == "auto":
@@ -82,6 +91,9 @@ def ingest_cmd(
             val_scenes=split_list(val_scenes),
             max_image_pixels=max_image_pixels,
             overwrite=overwrite,
+            engine=engine,
+            ray_address=ray_address,
+            cpus_per_unit=cpus_per_unit,
         )
         with progress() as bar:
             task = bar.add_task("ingest", total=None, info="")
