@@ -14,7 +14,6 @@ class KillOnceSource(FakeSource):
     `kill_after` frames, the first time only (`marker` records the try); each try appends its pid to
     `marker`."""
 
-    selection_options = FakeSource.selection_options + ("kill_unit", "kill_after", "marker")
 
     def __init__(self, scenes=("a", "b", "c"), n=3, kill_unit="b", kill_after=2, marker="."):
         super().__init__(scenes=scenes, n=n)
