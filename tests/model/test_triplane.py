@@ -126,3 +126,12 @@ def test_round_trip_per_axis(axis_i):
 def test_round_trip_3d_torch():
     g = torch.rand(64, 3, dtype=torch.float64) * torch.tensor([96.0, 96.0, 48.0])
     torch.testing.assert_close(ego_to_grid(grid_to_ego(g, PAPER), PAPER), g)
+
+
+def test_plane_axes_defined_once_match_their_names():
+    from tritool.model.triplane import PLANE_AXES, PLANE_NORMALS, PLANES, plane_axes
+
+    for name, (r, c), n in zip(PLANES, PLANE_AXES, PLANE_NORMALS):
+        assert name == "xyz"[r] + "xyz"[c]
+        assert {r, c, n} == {0, 1, 2}
+        assert plane_axes(name) == (r, c)

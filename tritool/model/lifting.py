@@ -49,12 +49,9 @@ import torch.nn.functional as F
 from tritool.geometry.camera import in_image, project
 from tritool.geometry.grid import GridSpec, cell_centers_ego, grid_to_ego, grid_to_normalized
 from tritool.model.precision import float32_geometry, full_precision
-from tritool.model.triplane import Triplane
+from tritool.model.triplane import PLANE_AXES, PLANE_NORMALS, Triplane
 
 VARIANTS = ("grid", "pillar")
-PLANES = ("xy", "xz", "yz")
-# For plane p, which grid axes it spans (rows, cols) and which it collapses.
-PLANE_AXES = {0: (0, 1, 2), 1: (0, 2, 1), 2: (1, 2, 0)}  # (row axis, col axis, orthogonal axis)
 
 
 # --------------------------------------------------------------------------------------------- pure functions
@@ -318,7 +315,7 @@ def pillar_queries(grid: GridSpec, n_anchors: int) -> dict[str, torch.Tensor]:
     S = grid.shape
     refs, n_pos, masks, planes, cells = [], [], [], [], []
     for p in range(3):
-        ra, ca, oa = PLANE_AXES[p]
+        (ra, ca), oa = PLANE_AXES[p], PLANE_NORMALS[p]
         ir, ic = torch.meshgrid(torch.arange(S[ra]), torch.arange(S[ca]), indexing="ij")
         ir, ic = ir.reshape(-1), ic.reshape(-1)
         nq = ir.numel()
@@ -438,8 +435,8 @@ class TriplaneLifting(nn.Module):
                     sums[p] = sums[p].index_add(1, cell[keep], q[:, keep].to(sum_dtype))
         out = []
         offsets = np.cumsum([0] + self.plane_sizes)
-        Sx, Sy, Sz = self.grid.shape
-        shapes = {0: (Sx, Sy), 1: (Sx, Sz), 2: (Sy, Sz)}
+        S = self.grid.shape
+        shapes = [(S[r], S[c]) for r, c in PLANE_AXES]
         for p in range(3):
             mean = sums[p] / self.plane_count[offsets[p]:offsets[p + 1]][None, :, None]  # average along the collapsed axis
             plane = self.out_norm[p](self.out_proj(mean))  # (B, Si*Sj, feat_dim)

@@ -18,6 +18,18 @@ import torch.nn.functional as F
 
 from tritool.model.precision import full_precision
 
+# The plane axes, defined here once (lifting, the renderer's gather sampler and the token layout import them).
+# Grid axes are 0 = x, 1 = y, 2 = z. Plane p, in Triplane order, spans PLANE_AXES[p] = (row axis, column
+# axis) and collapses PLANE_NORMALS[p], its orthogonal axis.
+PLANES = ("xy", "xz", "yz")
+PLANE_AXES = ((0, 1), (0, 2), (1, 2))
+PLANE_NORMALS = (2, 1, 0)
+
+
+def plane_axes(plane: str) -> tuple[int, int]:
+    """(row axis, column axis) of a plane by name ("xy", "xz", "yz"); axes 0 = x, 1 = y, 2 = z."""
+    return PLANE_AXES[PLANES.index(plane)]
+
 
 class Triplane(NamedTuple):
     xy: torch.Tensor  # (B, D, Sx, Sy)
@@ -44,10 +56,8 @@ def _sample_plane(plane: torch.Tensor, n_rows: torch.Tensor, n_cols: torch.Tenso
 def sample_triplane(planes: Triplane, n_xyz: torch.Tensor) -> torch.Tensor:
     """Features at normalised grid points n_xyz (B, M, 3) in [-1, 1]: elementwise product of the three
     bilinear samples -> (B, M, D). Points outside the box read zeros (callers mask them)."""
-    nx, ny, nz = n_xyz.unbind(-1)
-    f_xy = _sample_plane(planes.xy, nx, ny)
-    f_xz = _sample_plane(planes.xz, nx, nz)
-    f_yz = _sample_plane(planes.yz, ny, nz)
+    n = n_xyz.unbind(-1)
+    f_xy, f_xz, f_yz = (_sample_plane(plane, n[r], n[c]) for plane, (r, c) in zip(planes, PLANE_AXES))
     return f_xy * f_xz * f_yz
 
 

@@ -7,14 +7,9 @@ cameras only) drops the x < 0 half of P_xy and P_xz.
 from __future__ import annotations
 
 from tritool.errors import TritoolError
+from tritool.model.triplane import PLANES, plane_axes
 
 PATCH_BASELINE_PER_IMAGE = 160  # the paper's DINOv2-small / VQGAN image-patch tokenizers
-PLANES = ("xy", "xz", "yz")
-
-
-def plane_axes(plane: str) -> tuple[int, int]:
-    """Axis indices (0=x, 1=y, 2=z) of a plane's rows and columns."""
-    return {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}[plane]
 
 
 def plane_patch_grid(grid: tuple[int, int, int], patch: tuple[int, int, int], plane: str,

@@ -17,7 +17,7 @@ import pyarrow as pa
 import torch
 
 from tritool.errors import TritoolError
-from tritool.tokens.budget import PLANES
+from tritool.model.triplane import PLANES
 
 MANIFEST = "tokens_manifest.json"
 

@@ -23,7 +23,7 @@ from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.data.shards import (ShardSet, ShardWriter, check_other_parts, manifest_hash, read_part, sha256_file,
                                  write_part, writes_output_folder)
 from tritool.errors import TritoolError
-from tritool.tokens.budget import PLANES
+from tritool.model.triplane import PLANES
 from tritool.tokens.patchify import TokenLayout, patchify_plane, patchify_triplane
 from tritool.tokens.trajectory import (DEFAULT_DT_NS, INTERPOLATION, TOLERANCE_RULE, default_tolerance_ns,
                                        frame_rate_hz, sample_trajectory)

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from tritool.model.triplane import Triplane
-from tritool.tokens.budget import PLANES, plane_axes, plane_patch_grid
+from tritool.model.triplane import PLANES, Triplane, plane_axes
+from tritool.tokens.budget import plane_patch_grid
 
 
 @dataclass(frozen=True)

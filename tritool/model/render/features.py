@@ -22,11 +22,9 @@ import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
 from tritool.model.precision import full_precision
-from tritool.model.triplane import Triplane, sample_triplane
+from tritool.model.triplane import PLANE_AXES, Triplane, sample_triplane
 
 PLANE_SAMPLERS = ("gather", "grid_sample")
-# (row axis, column axis) of each plane, in Triplane order
-PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 
 
 def plane_table(plane: torch.Tensor) -> torch.Tensor:
