@@ -32,10 +32,14 @@ def test_eval_outputs_agree_and_use_held_out_only(trained, tmp_path):
     assert m["split"] == "heldout" and m["scenes"] == ["c"] and m["frames"] == 2 and m["train_scenes"] == ["a", "b"]
     assert {r["scene"] for r in m["per_image"]} == {"c"}
     assert "gaussian_weights=True" in m["metric_settings"]["ssim"]
-    # 2 cam sets x 2 resolutions x 3 methods
-    assert len(m["summary"]) == 12 and {e["method"] for e in m["summary"]} == {"triplane", "mean_colour", "equal_budget"}
+    # 2 cam sets x 2 resolutions x 4 methods
+    assert len(m["summary"]) == 16 and {e["method"] for e in m["summary"]} == {"triplane", "mean_colour", "equal_budget",
+                                                                              "previous_frame"}
     rows = list(csv.DictReader((tmp_path / "e" / "per_image.csv").open()))
-    assert len(rows) == len(m["per_image"]) == 2 * (1 + 2) * 2 * 3
+    # 3 methods on both frames of c, the previous frame on frame 1 only (scenes a, b, c share their timestamps,
+    # so frame 0 of c has none)
+    assert len(rows) == len(m["per_image"]) == 2 * (1 + 2) * 2 * 3 + 1 * (1 + 2) * 2
+    assert m["previous_frames"] == {"c/0": None, "c/1": ["c", 0]}
     for r, j in zip(rows, m["per_image"]):
         assert float(r["psnr"]) == j["psnr"] and float(r["ssim"]) == j["ssim"]
     # summary means are the means of the per-image rows, and the table prints them
@@ -118,3 +122,68 @@ def test_masks_exclude_pixels_per_camera(trained, tmp_path):
             assert ra["psnr"] == rb["psnr"] and ra["ssim"] == rb["ssim"]
         elif ra["method"] == "triplane":
             assert ra["psnr"] != rb["psnr"]
+
+
+def _log_frames(scene: str, first: int, n: int, t0_ns: int, moved_m: float = 0.0):
+    """Frames first..first+n-1 of one log at 10 Hz, renamed into `scene` (a log split into scenes)."""
+    from tests.data.fixtures import make_frame
+    from tritool.geometry import se3
+
+    out = []
+    for i in range(first, first + n):
+        f = make_frame(scene, i, t0_ns=t0_ns)
+        f.T_world_ego = se3.make_T(np.eye(3), [i * 1.0 + moved_m, 0, 0])
+        f.frame_index = i - first
+        out.append(f)
+    return out
+
+
+class _ListSource(FakeSource):
+    def __init__(self, by_scene):
+        super().__init__(scenes=tuple(by_scene), n=0)
+        self.by_scene = by_scene
+
+    def frames(self, unit):
+        yield from self.by_scene[unit.id]
+
+
+def test_previous_frame_refs_follow_the_log_across_a_split(tmp_path):
+    from tritool.data.shards import ShardSet
+    from tritool.engine.evaluate import previous_frame_refs
+
+    t0 = 1_700_000_000_000_000_000
+    scenes = {"f01": _log_frames("f01", 0, 2, t0), "f2": _log_frames("f2", 2, 1, t0),
+              # 0.1 s after f01 too, but 500 m away: another vehicle's log, not the previous frame
+              "far": _log_frames("far", 2, 1, t0, moved_m=500.0),
+              # 1 s after f2: more than 2.5 frame intervals, no previous frame
+              "late": _log_frames("late", 12, 1, t0)}
+    ingest(_ListSource(scenes), tmp_path / "s", IngestOptions(command="t"))
+    ds = ShardSet(tmp_path / "s")
+    prev = previous_frame_refs(ds, ds.refs(split=None))
+    got = {k: (None if v is None else (v.scene, v.frame_index)) for k, v in prev.items()}
+    assert got == {("f01", 0): None, ("f01", 1): ("f01", 0), ("f2", 0): ("f01", 1), ("far", 0): None,
+                   ("late", 0): None}
+
+
+def test_previous_frame_baseline_by_hand(tmp_path):
+    """Held-out f2 (grey levels of frame 2) against the previous frame f01/1 (frame 1's): PSNR by hand."""
+    from tests.engine_fixtures import train_tiny
+
+    t0 = 1_700_000_000_000_000_000
+    scenes = {"f01": _log_frames("f01", 0, 2, t0), "f2": _log_frames("f2", 2, 1, t0)}
+    ingest(_ListSource(scenes), tmp_path / "s", IngestOptions(val_scenes=["f2"], command="t"))
+    run = train_tiny(tmp_path / "s", tmp_path / "run", steps=1)
+    res = runner.invoke(app, ["eval-recon", str(run), "--data", str(tmp_path / "s"), "--out", str(tmp_path / "e")])
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "e" / "metrics.json").read_text())
+    assert m["previous_frames"] == {"f2/0": ["f01", 1]}
+    rows = [r for r in m["per_image"] if r["method"] == "previous_frame"]
+    # make_frame: camera k of frame i is the flat grey (40 i + 60 k) % 255, so frames 2 and 1 differ by 40 levels
+    assert {r["camera"] for r in rows} == {"CAM_BACK", "CAM_FRONT"}
+    for r in rows:
+        assert r["previous"] == ["f01", 1]
+        assert r["psnr"] == pytest.approx(10 * math.log10(1 / (40 / 255) ** 2), abs=0.05)
+    e = next(e for e in m["summary"] if e["method"] == "previous_frame")
+    assert e["images"] == 2 and e["psnr_mean"] == pytest.approx(20 * math.log10(255 / 40), abs=0.05)
+    tri = [r["psnr"] for r in m["per_image"] if r["method"] == "triplane"]
+    assert e["triplane_same_images"]["psnr_mean"] == pytest.approx(float(np.mean(tri)), abs=1e-12)

@@ -1,8 +1,12 @@
 """`tritool eval-recon`: encode held-out frames into triplanes, render every selected camera at each
-requested resolution, score against ground truth with the pinned metrics (SPEC §6), next to two baselines
+requested resolution, score against ground truth with the pinned metrics (SPEC §6), next to three baselines
 computed on the same images:
 
 - mean colour: every pixel predicted as the mean colour of that camera over the run's training scenes;
+- previous frame: the same camera's image of the frame just before in time on the same rig
+  (`previous_frame_refs`; also across a log split into a trained and a held-out scene). For a moving rig
+  this is the honest floor of a held-out frame; a log's first frame has none, so its summary says on how
+  many images it was scored and gives the triplane's mean on exactly those images beside it;
 - equal budget: each camera image downsampled so that all cameras together keep as many floats as the
   triplane (D_f * (Sx*Sy + Sx*Sz + Sy*Sz)), then upsampled back bicubically.
 
@@ -31,7 +35,13 @@ from tritool.data.shards import ShardSet, manifest_hash, sha256_file
 from tritool.errors import TritoolError
 from tritool.metrics.image import METRIC_SETTINGS, mean_std, psnr, ssim
 
-METHODS = ("triplane", "mean_colour", "equal_budget")
+METHODS = ("triplane", "mean_colour", "previous_frame", "equal_budget")
+PREV_TOLERANCE_INTERVALS = 2.5  # a previous frame at most this many median frame intervals earlier
+PREV_MAX_SPEED_MPS = 50.0  # ... and whose ego moved at most this fast (plus 1 m): the same rig, not another log
+PREVIOUS_FRAME_RULE = ("the frame before in the same scene; for a scene's first frame, the last frame of the scene "
+                       f"that ends latest before it, if at most {PREV_TOLERANCE_INTERVALS} median frame intervals "
+                       f"earlier and the ego moved at most {PREV_MAX_SPEED_MPS:g} m/s x the gap + 1 m (a log split "
+                       "into scenes); none otherwise")
 SPLITS = ("heldout", "train")  # "val" is read as "heldout"
 SSIM_MIN_SIDE = 11  # skimage's window for gaussian_weights=True, sigma=1.5: 2 * int(3.5 * 1.5 + 0.5) + 1
 
@@ -81,6 +91,47 @@ def train_mean_colours(ds: ShardSet, cameras: list[str], scenes: list[str], hw=(
     if count == 0:
         raise TritoolError(f"no frames in scenes {scenes}: cannot compute the mean-colour baseline", ds.root)
     return {c: (s / count).tolist() for c, s in sums.items()}
+
+
+def previous_frame_refs(ds: ShardSet, refs: list) -> dict:
+    """For each ref (`RowRef`), the ref of the frame just before it in time on the same rig, or None
+    (PREVIOUS_FRAME_RULE). Keys are (scene, frame_index). Reads only timestamps and poses, of the scored
+    scenes and of the scene (from the manifest's time spans) that ends latest before a scene's first frame."""
+    stamps: dict[str, list[tuple[int, object]]] = {}
+
+    def scene_rows(scene: str) -> list[tuple[int, object]]:
+        if scene not in stamps:
+            rows = [(int(ds.read_columns(r, ["timestamp_ns"])["timestamp_ns"]), r) for r in ds.refs(scenes=[scene])]
+            stamps[scene] = sorted(rows, key=lambda x: x[0])
+        return stamps[scene]
+
+    def interval(rows) -> float | None:
+        return float(np.median(np.diff([t for t, _ in rows]))) if len(rows) > 1 else None
+
+    def position(ref) -> np.ndarray:
+        return np.asarray(ds.read_columns(ref, ["T_world_ego"])["T_world_ego"], dtype=np.float64).reshape(4, 4)[:3, 3]
+
+    spans = [(s["name"], int(s["t_start_ns"]), int(s["t_end_ns"])) for s in ds.manifest["scenes"]
+             if s.get("t_end_ns") is not None]
+    out = {}
+    for ref in refs:
+        rows = scene_rows(ref.scene)
+        t = next(ts for ts, r in rows if r == ref)
+        earlier = [(ts, r) for ts, r in rows if ts < t]
+        prev = earlier[-1][1] if earlier else None
+        if prev is None:
+            before = [(end, name) for name, start, end in spans if name != ref.scene and end < t]
+            if before:
+                end, name = max(before)
+                other = scene_rows(name)
+                step = interval(rows) or interval(other)
+                gap = (t - end) / 1e9
+                cand = other[-1][1]
+                if step is not None and t - end <= PREV_TOLERANCE_INTERVALS * step and \
+                        np.linalg.norm(position(cand) - position(ref)) <= PREV_MAX_SPEED_MPS * gap + 1.0:
+                    prev = cand
+        out[(ref.scene, ref.frame_index)] = prev
+    return out
 
 
 def select_scenes(run, ds: ShardSet, split: str, scenes: list[str] | None = None) -> tuple[str, list[str]]:
@@ -207,6 +258,9 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
 
         lpips_fn = build_lpips("alex").to(device).eval()
 
+    previous = previous_frame_refs(ds, refs)
+    prev_views = PreviousViews(ds, all_cams, resolutions, req.max_image_pixels)
+
     rows: list[dict] = []
     frame_times = []
     pictures = []
@@ -221,6 +275,10 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
     for ref, item in zip(refs, loader):
         def view(hw):
             return item if tuple(hw) == enc_hw else item["extra"][size_key(hw)]
+
+        prev_ref = previous[(ref.scene, ref.frame_index)]
+        prev_images = prev_views.get(prev_ref)
+        prev_views.remember(ref, {size_key(hw): dict(zip(all_cams, view(hw)["images"])) for hw in resolutions})
 
         for set_name, cams in cam_sets:
             idx = [all_cams.index(c) for c in cams]
@@ -249,8 +307,12 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
                         "mean_colour": np.broadcast_to(np.asarray(means[c]), gt.shape),
                         "equal_budget": equal_budget_baseline(gt, len(cams), floats)[0],
                     }
+                    prev_img = prev_images.get(size_key((H, W)), {}).get(c)
+                    if prev_img is not None:
+                        preds["previous_frame"] = prev_img.permute(1, 2, 0).numpy().astype(np.float64)
                     for method, p in preds.items():
                         row = {"scene": ref.scene, "frame_index": ref.frame_index, "cam_set": set_name,
+                               **({"previous": [prev_ref.scene, prev_ref.frame_index]} if method == "previous_frame" else {}),
                                "resolution": f"{H}x{W}", "camera": c, "method": method,
                                "psnr": psnr(gt, p, keep), "ssim": ssim(gt, p, keep)}
                         if lpips_fn is not None:
@@ -287,7 +349,11 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
                            "scenes when the data holds them)",
             "equal_budget": f"each camera downsampled so all cameras keep <= {floats} floats (the triplane's "
                             "D_f*(SxSy+SxSz+SySz)), upsampled bicubically",
+            "previous_frame": f"the same camera's image of the previous frame on the rig: {PREVIOUS_FRAME_RULE}; "
+                              "scored only on images that have one (summary: images, and triplane_same_images)",
         },
+        "previous_frames": {f"{r.scene}/{r.frame_index}": (None if p is None else [p.scene, p.frame_index])
+                            for r in refs for p in [previous[(r.scene, r.frame_index)]]},
         "triplane_floats": floats,
         "train_mean_colours": means,
         "frame_seconds": frame_times,
@@ -314,8 +380,43 @@ def summarise(rows: list[dict], cam_sets, resolutions, with_lpips: bool) -> list
                 for c in cams:
                     sc = [r for r in sel if r["camera"] == c]
                     entry["per_camera"][c] = {f"{m}_mean": mean_std([r[m] for r in sc])[0] for m in metrics}
+                if method == "previous_frame":
+                    # a log's first frame has no previous frame: the triplane on exactly these images, beside it
+                    keys = {(r["scene"], r["frame_index"], r["camera"]) for r in sel}
+                    tri = [r for r in rows if r["cam_set"] == set_name and r["resolution"] == res
+                           and r["method"] == "triplane" and (r["scene"], r["frame_index"], r["camera"]) in keys]
+                    entry["triplane_same_images"] = {f"{m}_mean": mean_std([r[m] for r in tri])[0] for m in metrics}
                 out.append(entry)
     return out
+
+
+class PreviousViews:
+    """The previous frame's images for the previous-frame baseline, per size and camera: the frame scored just
+    before when it is that frame (consecutive frames are decoded once), else decoded here."""
+
+    def __init__(self, ds: ShardSet, cameras: list[str], resolutions, max_pixels):
+        self.ds, self.cameras, self.resolutions, self.max_pixels = ds, cameras, list(resolutions), max_pixels
+        self.last: tuple | None = None
+
+    def remember(self, ref, images: dict) -> None:
+        """images: {size_key: {camera: (3, H, W) tensor}} of the frame just scored."""
+        self.last = (ref, images)
+
+    def get(self, ref) -> dict:
+        if ref is None:
+            return {}
+        if self.last is not None and self.last[0] == ref:
+            return self.last[1]
+        frame = self.ds.read_frame(ref)
+        have = [c for c in self.cameras if c in {cam.name for cam in frame.cameras}]
+        if not have:
+            return {}
+        from tritool.data.dataset import frame_inputs
+
+        first, *rest = self.resolutions
+        item = frame_inputs(frame, have, first, extra_hw=rest, max_pixels=self.max_pixels)
+        views = {size_key(first): item, **{size_key(hw): item["extra"][size_key(hw)] for hw in rest}}
+        return {k: dict(zip(have, v["images"])) for k, v in views.items()}
 
 
 def _lpips(fn, gt, pred, device) -> float:

@@ -43,13 +43,23 @@ def summary_table(summary: list[dict], split: str) -> Table:
     for col in ["cameras", "resolution", "method", "PSNR", "SSIM"] + (["LPIPS"] if with_lpips else []) + ["frames"]:
         t.add_column(col)
     for e in summary:
-        row = [e["cam_set"], e["resolution"], e["method"],
+        row = [e["cam_set"], e["resolution"], method_label(e),
                f"{fmt(e['psnr_mean'], 2)} ± {fmt(e['psnr_std'], 2)}", f"{fmt(e['ssim_mean'], 4)} ± {fmt(e['ssim_std'], 4)}"]
         if with_lpips:
             row.append(f"{fmt(e['lpips_mean'], 4)} ± {fmt(e['lpips_std'], 4)}")
         row.append(str(e["frames"]))
         t.add_row(*map(_cell, row), style="bold" if e["method"] == "triplane" else None)
     return t
+
+
+def method_label(e: dict) -> str:
+    """A summary entry's method; the previous-frame baseline says on how many images it was scored (a log's
+    first frame has none) and what the triplane scored on exactly those."""
+    same = e.get("triplane_same_images")
+    if e["method"] != "previous_frame" or same is None:
+        return e["method"]
+    return (f"previous_frame ({e['images']} images; triplane on them {fmt(same['psnr_mean'], 2)} / "
+            f"{fmt(same['ssim_mean'], 4)})")
 
 
 def per_camera_table(summary: list[dict]) -> Table:
@@ -161,7 +171,7 @@ def write_report(result: dict, pictures: list[dict], report_dir: Path) -> Path:
         write_bytes_atomic(pca, encode_png(plane_pca(pic["planes"])))
         items.append((pic, grid.name, pca.name))
     rows = "".join(
-        f"<tr><td>{_h(e['cam_set'])}</td><td>{_h(e['resolution'])}</td><td>{_h(e['method'])}</td>"
+        f"<tr><td>{_h(e['cam_set'])}</td><td>{_h(e['resolution'])}</td><td>{_h(method_label(e))}</td>"
         f"<td>{_h(fmt(e['psnr_mean'], 2))} ± {_h(fmt(e['psnr_std'], 2))}</td>"
         f"<td>{_h(fmt(e['ssim_mean'], 4))} ± {_h(fmt(e['ssim_std'], 4))}</td>"
         f"<td>{_h(fmt(e.get('lpips_mean', float('nan')), 4))}</td><td>{_h(e['frames'])}</td></tr>"
