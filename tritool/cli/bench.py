@@ -1,10 +1,10 @@
-"""`tritool bench prefill` (the paper's Fig. 4 inference-time study) and `tritool bench policy` (its Table 2
-planning question) on this machine."""
+"""`tritool bench prefill` (the paper's Fig. 4 inference-time study), `tritool bench policy` (its Table 2
+planning question) and `tritool bench capacity` (where reconstruction loses: the capacity ladder) on this machine."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 from rich.table import Table
@@ -107,3 +107,70 @@ def policy_cmd(
         console.print(shown(f"trained on {len(res['scenes']['trained'])} scenes, scored {len(res['scenes']['scored'])} "
                       f"held-out scenes; wall {res['wall_s']:.0f} s, CPU {res['cpu_s']:.0f} s; wrote "
                       f"{paths['json']}, {paths['table']}, {paths['figure']}"), soft_wrap=True)
+
+
+@bench_app.command("capacity")
+def capacity_cmd(
+    data: Path = typer.Option(..., "--data", help="Shards directory (from tritool ingest)."),
+    work: Path = typer.Option(Path("runs/bench-capacity"), help="Work folder: capacity.json / .md, picture strips, "
+                                                                  "curves, and the autoencoder run (reused)."),
+    preset: str = typer.Option("cpu-small", help="Model + training preset of every stage."),
+    set_: List[str] = typer.Option([], "--set", help="Override any field, as fit --set (grid, D_f, renderer, train.*)."),
+    scenes: Optional[str] = typer.Option(None, help="Only these scenes (NAME,NAME), trained and held out."),
+    val_scenes: Optional[str] = typer.Option(None, help="Hold these out besides the manifest's val split."),
+    frames: int = typer.Option(4, help="At most this many training frames (a, b) and held-out frames (c)."),
+    stages: str = typer.Option("a,b,c", help="a: ceiling (auto-decoding), b: autoencoder on its training frames, "
+                                             "c: on held-out frames."),
+    ad_steps: int = typer.Option(2000, help="(a) auto-decoding steps (at most, with --ad-minutes)."),
+    ad_lr: float = typer.Option(2e-2, help="(a) the planes' peak learning rate."),
+    ad_minutes: Optional[float] = typer.Option(None, help="(a) budget of training steps in minutes."),
+    ad_eval_every: int = typer.Option(100, help="(a) convergence curve: full images every N steps."),
+    ae_steps: Optional[int] = typer.Option(None, help="(b) fit steps (default: the preset's)."),
+    ae_minutes: Optional[float] = typer.Option(None, help="(b) fit --time-budget-min."),
+    run: Optional[Path] = typer.Option(None, help="(b, c) score this fit run instead of training one."),
+    resolution: Optional[str] = typer.Option(None, help="HxW[,HxW] (default: the training size and 160x256)."),
+    patch: str = typer.Option("8,8,4", help="Patch size at which tokens per frame are reported."),
+    cams: str = typer.Option("all", help="Camera set: a count, all, or NAME,NAME."),
+    threads: Optional[int] = typer.Option(None, help="torch threads (default: torch's)."),
+):
+    """The capacity ladder: ceiling (a), autoencoder on training (b) and held-out frames (c), floors, equal budget."""
+    import json
+
+    from tritool.atomic import lock_folder
+    from tritool.bench.capacity import CapacityConfig, markdown, run_capacity, write_outputs
+    from tritool.data.dataset import parse_hw
+    from tritool.engine.autodecode import AutodecodeConfig
+    from tritool.errors import TritoolError
+
+    with user_errors():
+        if threads is not None:
+            if threads < 1:
+                raise TritoolError(f"--threads must be >= 1, got {threads}")
+            import torch
+
+            torch.set_num_threads(threads)
+        for name, v in (("frames", frames), ("ad-steps", ad_steps), ("ad-eval-every", ad_eval_every)):
+            if v < 1:
+                raise TritoolError(f"--{name} must be >= 1, got {v}")
+        for name, v in (("ad-minutes", ad_minutes), ("ae-minutes", ae_minutes), ("ad-lr", ad_lr)):
+            if v is not None and not v > 0:
+                raise TritoolError(f"--{name} must be positive, got {v}")
+        try:
+            patch_t = tuple(int(x) for x in split_list(patch))
+        except ValueError:
+            raise TritoolError(f"--patch takes three integers p_x,p_y,p_z, got {patch!r}") from None
+        if len(patch_t) != 3:
+            raise TritoolError(f"--patch takes three integers p_x,p_y,p_z, got {patch!r}")
+        cfg = CapacityConfig(
+            data=data, work=work, preset=preset, overrides=list(set_), scenes=split_list(scenes),
+            val_scenes=split_list(val_scenes), frames=frames, stages=tuple(split_list(stages) or ()),
+            autodecode=AutodecodeConfig(steps=ad_steps, lr_planes=ad_lr, eval_every=ad_eval_every,
+                                        time_budget_s=ad_minutes * 60 if ad_minutes else None),
+            ae_steps=ae_steps, ae_minutes=ae_minutes, run=run,
+            resolutions=[parse_hw(r) for r in split_list(resolution)] if resolution else None, patch=patch_t, cams=cams)
+        work.mkdir(parents=True, exist_ok=True)
+        with lock_folder(work, "capacity work folder"):
+            result, pictures = run_capacity(cfg, log=lambda m: console.print(shown(m), soft_wrap=True))
+            paths = write_outputs(result, pictures, work)
+        out.print(markdown(result), markup=False, highlight=False)
+        console.print(shown(f"wall {result['wall_s']:.0f} s; wrote {json.dumps(paths)}"), soft_wrap=True)
