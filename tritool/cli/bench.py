@@ -122,7 +122,7 @@ def capacity_cmd(
     stages: str = typer.Option("a,b,c", help="a: ceiling (auto-decoding), b: autoencoder on its training frames, "
                                              "c: on held-out frames."),
     ad_steps: int = typer.Option(2000, help="(a) auto-decoding steps (at most, with --ad-minutes)."),
-    ad_lr: float = typer.Option(2e-2, help="(a) the planes' peak learning rate."),
+    ad_lr: float = typer.Option(1e-1, help="(a) the planes' peak learning rate."),
     ad_minutes: Optional[float] = typer.Option(None, help="(a) budget of training steps in minutes."),
     ad_eval_every: int = typer.Option(100, help="(a) convergence curve: full images every N steps."),
     ae_steps: Optional[int] = typer.Option(None, help="(b) fit steps (default: the preset's)."),

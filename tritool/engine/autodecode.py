@@ -32,7 +32,7 @@ from tritool.model.triplane import PLANE_AXES, Triplane
 @dataclass
 class AutodecodeConfig:
     steps: int = 2000
-    lr_planes: float = 2e-2  # the planes' peak lr (the renderer uses fit's train.lr); same warm-up + cosine
+    lr_planes: float = 1e-1  # the planes' peak lr (the renderer uses fit's train.lr); same warm-up + cosine
     init_std: float = 0.1  # planes start at 1 + init_std * N(0, 1): their product starts near 1 (lifting's out_bias)
     eval_every: int = 100  # full-image PSNR of every frame at the training size every this many steps
     time_budget_s: float | None = None  # training-step seconds (the curve's renders not counted): fixes the step
