@@ -41,6 +41,24 @@ def test_cpu_small_preset():
     assert cfg.image_hw[0] % cfg.encoder.stride == 0 and cfg.image_hw[1] % cfg.encoder.stride == 0
 
 
+def test_cpu_real_preset():
+    """cpu-small's encoder, lifting and box with twice the cells per axis, D_f 16 and importance sampling."""
+    from tritool.engine.config import get_fit_preset
+
+    real, small = get_preset("cpu-real"), get_preset("cpu-small")
+    spec = real.grid_spec()
+    assert spec.shape == (64, 64, 32) and real.feat_dim == 16
+    assert spec.extent_m == small.grid_spec().extent_m
+    assert spec.x.m_knots == (-60.0, -24.0, 24.0, 60.0) and spec.x.g_knots == (0.0, 8.0, 56.0, 64.0)
+    assert spec.z.m_knots == (-3.0, 9.0, 25.0) and spec.z.g_knots == (0.0, 24.0, 32.0)
+    # 16 x (64*64 + 64*32 + 64*32) floats per frame, twice cpu-small's 32 x (32*32 + 2 * 32*16) = 65,536.
+    assert real.feat_dim * (64 * 64 + 2 * 64 * 32) == 131_072
+    assert real.render.n_samples == 16 and real.render.n_importance == 16 and small.render.n_importance == 0
+    assert real.encoder == small.encoder and real.lifting == small.lifting and real.image_hw == small.image_hw
+    fit = get_fit_preset("cpu-real")
+    assert fit.preset == "cpu-real" and fit.model == real and fit.train.lpips_patches == 0
+
+
 def test_unknown_preset():
     with pytest.raises(TritoolError, match="cpu-small"):
         get_preset("huge")
@@ -104,7 +122,10 @@ def test_bad_overrides_raise(bad):
 #   output LNs 1,152 -> 1,010,880. (The paper reports 6.5M for its 4 attention layers, widths unpublished.)
 # paper grid: 8 heads x 1 x 4 (hzp 32): per set 37,056 + (192*64+64 = 12,352) + (192*32+32 = 6,176)
 #   + 111,168 + 768 + 295,872 = 463,392, x2 = 926,784 -> 45,312 + 926,784 + 1,152 = 973,248.
+# cpu-real: cpu-small's lifting with D_f 16 < d 32: + output projection 32*16+16 = 528; output LNs 3 x 2 x 16
+#   = 96 instead of 192: pillar 25,952 - 96 + 528 = 26,384; grid 22,688 - 96 + 528 = 23,120.
 LIFTING_COUNTS = {("cpu-small", "pillar"): 25_952, ("cpu-small", "grid"): 22_688,
+                  ("cpu-real", "pillar"): 26_384, ("cpu-real", "grid"): 23_120,
                   ("paper", "pillar"): 1_010_880, ("paper", "grid"): 973_248}
 
 

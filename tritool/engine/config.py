@@ -52,6 +52,8 @@ TRAIN_PRESETS = {
     # 6144 rays x 16 samples (model preset) instead of 4096 x 32: a 15% cheaper step, as good per step
     # (20.03 vs 20.05 dB at 600 steps), so 2400 steps fit in ~9 minutes on 2 cores. lr 5e-3: +0.37 dB over 3e-3 at 600 steps.
     "cpu-small": TrainConfig(steps=2400, rays_per_step=6144, lpips_patches=0, lambda_lpips=0.0, lr=5e-3),
+    # cpu-real: cpu-small's schedule; `fit --time-budget-min 15` sets its step count on a given machine.
+    "cpu-real": TrainConfig(steps=2400, rays_per_step=6144, lpips_patches=0, lambda_lpips=0.0, lr=5e-3),
     "paper": TrainConfig(steps=100_000, frames_per_step=1, rays_per_step=8192, lpips_patches=4, lr=4e-4,
                          warmup_steps=1000, checkpoint_every=2000),
 }
