@@ -22,6 +22,13 @@ def shards(tmp_path_factory):
     return out
 
 
+def _strict(text):
+    def no_constants(name):
+        raise AssertionError(f"{name} in capacity.json")
+
+    return json.loads(text, parse_constant=no_constants)
+
+
 def _args(shards, work):
     sets = [x for s in TINY if not s.startswith("train.num_workers") for x in ("--set", s)]
     return ["bench", "capacity", "--data", str(shards), "--work", str(work), "--frames", "2", "--ad-steps", "6",
@@ -31,7 +38,7 @@ def _args(shards, work):
 def test_capacity_ladder_outputs(shards, tmp_path):
     res = runner.invoke(app, _args(shards, tmp_path / "w"))
     assert res.exit_code == 0, res.output
-    m = json.loads((tmp_path / "w" / "capacity.json").read_text())
+    m = _strict((tmp_path / "w" / "capacity.json").read_text())
     assert m["train_frames"] == [["a", 0], ["a", 1]] and m["heldout_frames"] == [["c", 0], ["c", 1]]
     assert m["train_scenes"] == ["a", "b"] and m["heldout_scenes"] == ["c"]
     assert [p["step"] for p in m["stages"]["a"]["curve"]] == [0, 3, 6] and m["stages"]["a"]["steps"] == 6
@@ -41,9 +48,9 @@ def test_capacity_ladder_outputs(shards, tmp_path):
     assert methods == {("train", x) for x in ("a", "b", "mean_colour", "previous_frame", "equal_budget")} | \
         {("heldout", x) for x in ("c", "mean_colour", "previous_frame", "equal_budget")}
     for e in m["summary"]:
-        sel = [r["psnr"] for r in m["per_image"]
+        sel = [float(r["psnr"]) for r in m["per_image"]  # "inf": an exact reconstruction (flat FakeSource images)
                if (r["frames"], r["resolution"], r["method"]) == (e["frames"], e["resolution"], e["method"])]
-        assert e["psnr_mean"] == pytest.approx(float(np.mean(sel)), abs=1e-12) and e["images"] == len(sel)
+        assert float(e["psnr_mean"]) == pytest.approx(float(np.mean(sel)), abs=1e-12) and e["images"] == len(sel)
     by = {(e["frames"], e["resolution"], e["method"]): e for e in m["summary"]}
     for r in ("16x24", "24x36"):
         lo = m["losses"][r]
@@ -60,10 +67,20 @@ def test_capacity_ladder_outputs(shards, tmp_path):
         assert (tmp_path / "w" / f).stat().st_size > 0
     assert m["footprint"]["source"].startswith("rendered depth of stage (a)")  # FakeSource frames have no depth
 
-    # a rerun reuses the autoencoder (same config and scenes): the training cost recorded the first time
-    again = runner.invoke(app, _args(shards, tmp_path / "w") + ["--stages", "b,c"])
+    assert m["equal_budget_exact"] == []
+
+    # a rerun reuses the autoencoder (same config and scenes): the training cost recorded the first time.
+    # At 11x15 the 1,024 floats exceed the images' 2 x 3 x 11 x 15 = 990: the equal budget is exact, not scored
+    # (no Infinity in the JSON), and the table says so.
+    again = runner.invoke(app, _args(shards, tmp_path / "w") + ["--stages", "b,c", "--resolution", "16x24,11x15"])
     assert again.exit_code == 0 and "reusing the autoencoder" in again.output, again.output
-    m2 = json.loads((tmp_path / "w" / "capacity.json").read_text())
+
+    m2 = _strict((tmp_path / "w" / "capacity.json").read_text())
+    assert m2["equal_budget_exact"] == ["11x15"] and m2["resolutions"] == ["16x24", "11x15"]
+    assert {e["method"] for e in m2["summary"] if e["resolution"] == "11x15"} == {"b", "c", "mean_colour",
+                                                                                 "previous_frame"}
+    assert "| bicubic at equal budget | train (2) | " in (tmp_path / "w" / "capacity.md").read_text()
+    assert "exact: the triplane has as many floats as the images" in (tmp_path / "w" / "capacity.md").read_text()
     assert m2["stages"]["b"]["cost"] == m["stages"]["b"]["cost"] and "a" not in m2["stages"]
     assert by["train", "16x24", "b"]["psnr_mean"] == next(
         e["psnr_mean"] for e in m2["summary"] if (e["frames"], e["resolution"], e["method"]) == ("train", "16x24", "b"))

@@ -307,6 +307,8 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
                    {key: lambda fi, k, c: np.broadcast_to(np.asarray(means[c]), (*hw, 3))}, cameras, train_hw)
             _score(rows, "previous_frame", frame_set, items, refs,
                    {key: lambda fi, k, c, key=key: prev[fi].get(key, {}).get(c)}, cameras, train_hw)
+            if floats >= len(cameras) * 3 * hw[0] * hw[1]:
+                continue  # the budget holds the images exactly: no reference to beat (capacity.json "equal_budget_exact")
             _score(rows, "equal_budget", frame_set, items, refs,
                    {key: lambda fi, k, c, hw=hw, items=items: equal_budget_baseline(
                        _view(items[fi], hw, train_hw)["images"][k].permute(1, 2, 0).numpy().astype(np.float64),
@@ -385,6 +387,7 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
         "cameras": cameras, "resolutions": [size_key(h) for h in hws], "grid": list(grid.shape),
         "feat_dim": mc.feat_dim, "triplane_floats": floats, "image_floats_per_frame": image_floats,
         "tokens": _tokens(grid.shape, cfg.patch),
+        "equal_budget_exact": [size_key(hw) for hw in hws if floats >= len(cameras) * 3 * hw[0] * hw[1]],
         "previous_frame_rule": PREVIOUS_FRAME_RULE,
         "previous_frames": {f"{r.scene}/{r.frame_index}": (None if p is None else [p.scene, p.frame_index])
                             for r in train_refs + held_refs for p in [previous[(r.scene, r.frame_index)]]},
@@ -446,6 +449,9 @@ def markdown(result: dict) -> str:
         cells = []
         for r in res:
             e = _entry(s, frame_set, r, method)
+            if e is None and method == "equal_budget" and r in result.get("equal_budget_exact", ()):
+                cells.append("exact: the triplane has as many floats as the images")
+                continue
             cells.append("-" if e is None else f"{_fmt(e['psnr_mean'])} / {_fmt(e['ssim_mean'], 3)}"
                          + (f" ({e['images']} img)" if method == "previous_frame" else ""))
         n = next((e["frame_count"] for e in s if e["frames"] == frame_set and e["method"] == method), 0)
@@ -459,9 +465,11 @@ def markdown(result: dict) -> str:
         lines.append(row(STAGE_NAMES["b"], "train", "b", st["b"]["steps"], _fmt(cost.get("cpu_s_per_step"), 3)))
         if any(e["method"] == "c" for e in s):
             lines.append(row(STAGE_NAMES["c"], "heldout", "c"))
+    exact = bool(result.get("equal_budget_exact"))
     for frame_set in ("train", "heldout"):
         for f in FLOORS:
-            if any(e["frames"] == frame_set and e["method"] == f for e in s):
+            if any(e["frames"] == frame_set and e["method"] == f for e in s) or (
+                    f == "equal_budget" and exact and any(e["frames"] == frame_set for e in s)):
                 lines.append(row(FLOOR_NAMES[f], frame_set, f))
     lines.append("")
     for r in res:
@@ -496,6 +504,19 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def strict_json(obj):
+    """obj with every non-finite float as the string "inf", "-inf" or "nan" (float() reads them back): strict JSON
+    parsers reject json's bare Infinity / NaN, and an exact reconstruction (a flat image, an unmoved rig's
+    previous frame) has an infinite PSNR."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    return obj
+
+
 def write_outputs(result: dict, pictures: dict, work: Path) -> dict:
     from tritool.atomic import write_bytes_atomic, write_json_atomic
     from tritool.data.images import encode_png
@@ -503,7 +524,7 @@ def write_outputs(result: dict, pictures: dict, work: Path) -> dict:
 
     work = Path(work)
     paths = {"json": work / "capacity.json", "table": work / "capacity.md"}
-    write_json_atomic(paths["json"], result)
+    write_json_atomic(paths["json"], strict_json(result))
     write_bytes_atomic(paths["table"], markdown(result).encode())
     big = result["resolutions"][-1]
     for st, (item, ref, by_hw) in pictures.items():
