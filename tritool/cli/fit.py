@@ -1,4 +1,4 @@
-"""`tritool fit --data SHARDS --out RUN [--preset cpu-small|paper] [--cams ...] [--steps N] [--resume]`."""
+"""`tritool fit --data SHARDS --out RUN [--preset cpu-small|cpu-real|paper] [--cams ...] [--steps N] [--resume]`."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from tritool.cli.common import console, shown, split_list, user_errors
 def fit_cmd(
     data: Path = typer.Option(..., "--data", help="Shards directory (from tritool ingest)."),
     out: Path = typer.Option(..., "--out", "-o", help="Run directory (config, checkpoints, metrics, model.pt)."),
-    preset: str = typer.Option("cpu-small", help="cpu-small (laptop CPU) | paper (GPU)."),
+    preset: str = typer.Option("cpu-small", help="cpu-small (laptop CPU) | cpu-real (real camera images on a CPU) | paper (GPU)."),
     cams: Optional[str] = typer.Option(None, help="4 | 7 | all | NAME,NAME (a number = first N in rig order)."),
     steps: Optional[int] = typer.Option(None, help="Training steps (overrides the preset)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the newest checkpoint in --out."),
