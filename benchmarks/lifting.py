@@ -109,7 +109,7 @@ def run_case(case: dict) -> dict:
             mm = matmul_baseline()
             sync()
             t0 = time.perf_counter()
-            feats = model._features(images)
+            feats = model.image_features(images)
             sync()
             t1 = time.perf_counter()
             planes = model.lifting(feats, K, T, hw)

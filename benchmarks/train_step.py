@@ -210,7 +210,7 @@ def run_case(case: dict) -> dict:
         done("select_rays", t0)
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):  # fit's autocast
             t0 = phase("encoder")
-            feats = model._features(batch["images"])
+            feats = model.image_features(batch["images"])
             done("encoder", t0)
             t0 = phase("lifting")
             planes = model.lifting(feats, batch["K"], batch["T_ego_cam"], image_hw=(H, W))

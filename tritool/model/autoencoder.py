@@ -61,24 +61,25 @@ class TriplaneAutoencoder(nn.Module):
     def grid_spec(self) -> GridSpec:
         return self._grid
 
-    def _features(self, images: torch.Tensor) -> torch.Tensor:
-        """images (B, N, 3, H, W) in [0, 1] -> features (B, N, C, Hf, Wf)."""
+    def image_features(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, N, 3, H, W) in [0, 1] -> ImageEnc features (B, N, C, Hf, Wf)."""
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, N, 3, H, W), got {tuple(images.shape)}")
         B, N = images.shape[:2]
         f = self.encoder(images.flatten(0, 1))
         return f.view(B, N, *f.shape[1:])
 
-    def encode_continuous(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> Triplane:
-        """The triplane before any quantisation."""
-        feats = self._features(images)
+    def encode_continuous(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor,
+                          features: torch.Tensor | None = None) -> Triplane:
+        """The triplane before any quantisation (features: image_features(images) when already computed)."""
+        feats = self.image_features(images) if features is None else features
         return self.lifting(feats, K, T_ego_cam, image_hw=tuple(images.shape[-2:]))
 
-    def encode_with_codes(self, images: torch.Tensor, K: torch.Tensor,
-                          T_ego_cam: torch.Tensor) -> tuple[Triplane, TriplaneCodes | None]:
+    def encode_with_codes(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor,
+                          features: torch.Tensor | None = None) -> tuple[Triplane, TriplaneCodes | None]:
         """(Triplane, codes): with FSQ each plane cell's feature vector is quantised (straight-through)
         and its index returned; without FSQ codes is None."""
-        planes = self.encode_continuous(images, K, T_ego_cam)
+        planes = self.encode_continuous(images, K, T_ego_cam, features)
         if self.fsq is None:
             return planes, None
         q_planes, codes = [], []

@@ -14,7 +14,6 @@ from typing import Callable
 
 import numpy as np
 import pyarrow as pa
-import torch
 
 from tritool import __version__
 from tritool.atomic import write_json_atomic
@@ -24,7 +23,8 @@ from tritool.data.shards import (ShardSet, ShardWriter, check_other_parts, manif
                                  write_part, writes_output_folder)
 from tritool.errors import TritoolError
 from tritool.tokens.budget import PLANES
-from tritool.tokens.patchify import TokenLayout, patchify_plane, patchify_triplane
+from tritool.tokens.encode import encode_frames, token_arrays
+from tritool.tokens.patchify import TokenLayout
 from tritool.tokens.trajectory import (DEFAULT_DT_NS, INTERPOLATION, TOLERANCE_RULE, default_tolerance_ns,
                                        frame_rate_hz, sample_trajectory)
 
@@ -155,8 +155,7 @@ def export_scene(model, cfg, data: Path, scene: str, out_dir: Path, opts: Export
             images = frame["images"][None].to(opts.device)
             K = frame["K"][None].to(opts.device)
             T = frame["T_ego_cam"][None].to(opts.device)
-            with torch.no_grad():
-                planes, codes = model.encode_with_codes(images, K, T)
+            enc = encode_frames(model, images, K, T)
             try:
                 tr = sample_trajectory(stamps, poses, int(stamps[i]), past, future, traj.dt_ns, traj.tolerance_ns)
             except ValueError as e:  # not reached: export_tokens checked the stamps' order
@@ -165,16 +164,12 @@ def export_scene(model, cfg, data: Path, scene: str, out_dir: Path, opts: Export
                       "T_world_ego": frame["T_world_ego"].reshape(-1).tolist(), "cameras": cams,
                       "traj_xy": tr["xy"].reshape(-1).tolist(), "traj_yaw": tr["yaw"].tolist(),
                       "traj_valid": tr["valid"].tolist()}
-            if opts.mode == "continuous":
-                toks = patchify_triplane(planes, layout)
-                np_dtype = np.float16 if opts.dtype == "float16" else np.float32
-                for p in PLANES:
-                    values[f"tokens_{p}"] = pa.array(toks[p][0].cpu().numpy().astype(np_dtype).reshape(-1))
-            else:
-                for p, c in zip(PLANES, codes):
-                    row0, rows, _, pi, pj = layout.plane(p)
-                    idx = patchify_plane(c[:, None].float(), pi, pj, row0, rows)  # (1, L, pi*pj), exact ints
-                    values[f"codes_{p}"] = idx[0].reshape(-1).to(torch.int32).tolist()
+            arrays = token_arrays(enc.planes, enc.codes, layout, opts.mode, opts.dtype)
+            for p in PLANES:
+                if opts.mode == "continuous":
+                    values[f"tokens_{p}"] = pa.array(arrays[p][0].reshape(-1))
+                else:
+                    values[f"codes_{p}"] = arrays[p][0].reshape(-1).tolist()
             writer.write(TokenRow(scene, values))
         shards = writer.close()
     except BaseException:
