@@ -389,23 +389,36 @@ class TriplaneLifting(nn.Module):
     def num_queries(self) -> int:
         return int(self.ref_ego.shape[0])
 
-    def _run_chunk(self, s: int, e: int, values: list[torch.Tensor], K, T_ego_cam, image_hw) -> torch.Tensor:
-        """All layers on queries [s, e) -> (B, e - s, dim)."""
+    def _run_chunk(self, s: int, e: int, values: list[torch.Tensor], K, T_ego_cam, image_hw,
+                   sets: slice = slice(None), q0: torch.Tensor | None = None) -> torch.Tensor:
+        """The layers self.sets[sets] (values: one per layer of them) on queries [s, e), from the positional
+        queries or from the states q0 (B, Q, dim) -> (B, e - s, dim)."""
         B = K.shape[0]
         geo = chunk_geometry(K, T_ego_cam, self.ref_ego[s:e], image_hw)
         pos = self.pos_mlp(sinusoidal_encoding(self.n_pos[s:e], self.axis_mask[s:e], self.cfg.pe_freqs))
         if self.plane_embed is not None:
             pos = pos + self.plane_embed[self.plane[s:e]]
         pos = pos[None].expand(B, -1, -1)
-        q = pos
-        for layer, v in zip(self.sets, values):
+        q = pos if q0 is None else q0[:, s:e].to(pos.dtype)
+        for layer, v in zip(self.sets[sets], values):
             q = layer(q, pos, v, geo)
         return q
 
+    def query_states(self, feats: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor,
+                     image_hw: tuple[int, int], sets: int) -> torch.Tensor:
+        """(B, Q, dim) state of every query after the first `sets` lifting sets, in query order: what
+        `forward(..., start=(sets, states))` continues from (a policy that trains only the last sets caches it)."""
+        K, T_ego_cam = full_precision(K), full_precision(T_ego_cam)
+        values = [layer.per_image.values(feats) for layer in self.sets[:sets]]
+        chunk = max(1, int(self.cfg.query_chunk))
+        return torch.cat([self._run_chunk(s, min(self.num_queries, s + chunk), values, K, T_ego_cam, image_hw,
+                                          slice(0, sets)) for s in range(0, self.num_queries, chunk)], 1)
+
     def forward(self, feats: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor,
-                image_hw: tuple[int, int]) -> Triplane:
+                image_hw: tuple[int, int], start: tuple[int, torch.Tensor] | None = None) -> Triplane:
         """feats (B, N, C, Hf, Wf) spanning images of size image_hw = (H, W); K (B, N, 3, 3) for that size;
-        T_ego_cam (B, N, 4, 4) -> Triplane xy (B, feat_dim, Sx, Sy), xz (B, feat_dim, Sx, Sz), yz (B, feat_dim, Sy, Sz)."""
+        T_ego_cam (B, N, 4, 4) -> Triplane xy (B, feat_dim, Sx, Sy), xz (B, feat_dim, Sx, Sz), yz (B, feat_dim, Sy, Sz).
+        start = (k, states): run only sets k.. from the query states after set k-1 (`query_states(..., k)`)."""
         if feats.dim() != 5:
             raise ValueError(f"feats must be (B, N, C, Hf, Wf), got {tuple(feats.shape)}")
         B, N = feats.shape[:2]
@@ -414,7 +427,9 @@ class TriplaneLifting(nn.Module):
         # Calibrations stay float32 whatever the features' dtype (bf16 under autocast): projection runs
         # in float32 (project_reference_points), so fit under autocast sees eval's geometry.
         K, T_ego_cam = full_precision(K), full_precision(T_ego_cam)
-        values = [layer.per_image.values(feats) for layer in self.sets]  # query independent: once per forward
+        first, q0 = start if start is not None else (0, None)
+        run = slice(first, None)
+        values = [layer.per_image.values(feats) for layer in self.sets[run]]  # query independent: once per forward
         dim = self.cfg.dim
         # plane sums accumulate up to Sz (grid) queries per cell: float32, whatever the query dtype
         sum_dtype = torch.promote_types(feats.dtype, torch.float32)
@@ -426,9 +441,9 @@ class TriplaneLifting(nn.Module):
             if use_ckpt:
                 from torch.utils.checkpoint import checkpoint
 
-                q = checkpoint(self._run_chunk, s, e, values, K, T_ego_cam, image_hw, use_reentrant=False)
+                q = checkpoint(self._run_chunk, s, e, values, K, T_ego_cam, image_hw, run, q0, use_reentrant=False)
             else:
-                q = self._run_chunk(s, e, values, K, T_ego_cam, image_hw)
+                q = self._run_chunk(s, e, values, K, T_ego_cam, image_hw, run, q0)
             for p in range(3):
                 cell = self.plane_cell[s:e, p]
                 keep = cell >= 0
