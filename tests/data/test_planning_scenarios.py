@@ -1,5 +1,6 @@
-"""Planning scenarios: road geometry by hand, scenario behaviour (the past hides what the future does), labels,
-determinism, and that the images show the cue (brake lights)."""
+"""Planning scenarios: road geometry by hand, scenario behaviour (the past hides what the future does, every
+manoeuvre starts after the last anchor, the true futures are collision-free), labels, per-frame poses and
+objects, anchor-only rendering, determinism, and that the images show the cue (brake lights)."""
 
 from __future__ import annotations
 
@@ -9,11 +10,13 @@ import math
 import numpy as np
 import pytest
 
-from tritool.bench.policy_data import sample_ego_trajectory
 from tritool.data.synthetic import FRONT_CAMERAS, Road, camera_spec, render_camera
-from tritool.data.synthetic.planning import PlanningDataConfig, read_scenarios, write_planning_data
-from tritool.data.synthetic.scenarios import (EGO_FRONT_M, PLANNING_SCENARIOS, ProfileMover, anchor_frames,
-                                              make_planning_scene, scenario_of)
+from tritool.data.synthetic.planning import (PlanningDataConfig, anchor_trajectory, read_scenarios, scene_record,
+                                             write_planning_data)
+from tritool.data.synthetic.scenarios import (EGO_FOOTPRINT, EGO_FRONT_M, PLANNING_SCENARIOS, ProfileMover,
+                                              anchor_frames, anchor_window, make_planning_scene, scenario_of)
+from tritool.policy.metrics import swept_collisions
+from tritool.tokens.trajectory import sample_trajectory
 from tritool.errors import TritoolError
 from tritool.geometry.se3 import invert_T, yaw_of
 
@@ -52,7 +55,7 @@ def _relative(spec, frame: int):
     n = 71
     ts = np.array([spec.frame_timestamp_ns(k) for k in range(n)], dtype=np.int64)
     poses = np.stack([spec.trajectory.T_world_ego_at_ns(t) for t in ts])
-    return sample_ego_trajectory(ts, poses, int(ts[frame]), 10, 50)
+    return sample_trajectory(ts, poses, int(ts[frame]), 10, 50)
 
 
 @pytest.mark.parametrize("scenario, sign", [("curve_left", 1.0), ("curve_right", -1.0)])
@@ -66,7 +69,8 @@ def test_curve_future_turns_while_the_past_is_straight(scenario, sign):
         assert np.abs(past_yaw).max() < 1e-9 and np.abs(past_y).max() < 1e-6  # straight, in the ego's own line
         assert sign * tr["yaw"][-1] > 0.15  # ~9 degrees or more of turn within 5 s
         ahead = road.curve_start - traj.s_at(a * 0.1)
-        assert 18.0 <= ahead <= 40.0
+        assert 1.0 <= ahead <= 30.0  # still ahead at every anchor
+    assert 18.0 <= road.curve_start - traj.s_at(info["anchor_frames"][0] * 0.1) <= 30.0
     # the road drives the ego: it stays on its lane centre through the bend, heading along the road
     l0 = road.lane_center(info["ego_lane"])
     for t in np.linspace(0.0, 6.5, 27):
@@ -82,8 +86,8 @@ def test_lead_brake_ego_slows_behind_the_lead_car():
     traj = spec.trajectory
     lead = next(m for m in spec.movers if isinstance(m, ProfileMover))
     v = info["ego_speed_mps"]
-    first = info["anchor_frames"][0] * 0.1
-    assert p["lead_brake_t_s"] <= first < p["ego_brake_t_s"]  # at t0 the lead brakes; the ego has not reacted yet
+    first, last = info["anchor_frames"][0] * 0.1, info["anchor_frames"][-1] * 0.1
+    assert p["lead_brake_t_s"] < first and last < p["ego_brake_t_s"]  # lights on at every t0; the ego brakes later
     tr = _relative(spec, info["anchor_frames"][0])
     past_speed = np.linalg.norm(np.diff(tr["xy"][:11], axis=0), axis=1) / 0.1
     np.testing.assert_allclose(past_speed, v, rtol=1e-6)
@@ -133,6 +137,50 @@ def test_obstacle_ego_stops_or_changes_lane_before_the_barrier():
             assert abs(tr["xy"][-1, 1]) > 3.0  # one lane width sideways within 5 s
 
 
+def test_every_maneuver_starts_after_the_last_anchor_and_the_truth_never_collides():
+    """50 scenes: at every anchor the past second is plain constant-speed driving (the manoeuvre starts after
+    the last t0) and the true 5 s future's swept footprint clears the lead car and the barrier."""
+    t_first, t_last = anchor_window(71)
+    assert (t_first, t_last) == (1.0, 2.0)
+    started = []
+    for i in range(50):
+        spec, info = make_planning_scene(0, i, scenario_of(i))
+        start = info["params"]["maneuver_start_s"]
+        if info["scenario"] == "cruise":
+            assert start is None
+            continue
+        started.append(start)
+        assert start > t_last + 0.05 and start < t_first + 5.0  # after every anchor, inside the first one's 5 s
+        rec = {"name": spec.name, **scene_record(spec, info, 71)}
+        assert len(rec["objects"]) == {"curve_left": 0, "curve_right": 0, "lead_brake": 1, "obstacle": 1}[info["scenario"]]
+        for a in (10, 15, 20):
+            tr = anchor_trajectory(rec, a)
+            speed = np.linalg.norm(np.diff(tr["xy"][:11], axis=0), axis=1) / 0.1
+            np.testing.assert_allclose(speed, info["ego_speed_mps"], rtol=1e-6)
+            assert np.abs(tr["yaw"][:11]).max() < 1e-9
+            if len(tr["objects"]):
+                hit = swept_collisions(tr["xy"][None, 11:], tr["objects"][None], tr["objects_valid"][None], EGO_FOOTPRINT)
+                assert hit.tolist() == [0], (spec.name, a)
+    assert len(started) == 40
+
+
+def test_scene_record_objects_by_hand():
+    """The lead car's recorded world pose is its road-frame box through T_world_road; in the ego frame at t0
+    (anchor_trajectory) it sits gap + v t0 - (ego s at t0) ahead, on the ego's line."""
+    spec, info = make_planning_scene(0, 3, "lead_brake")
+    rec = {"name": spec.name, **scene_record(spec, info, 71)}
+    lead = next(m for m in spec.movers if isinstance(m, ProfileMover))
+    (obj,) = rec["objects"]
+    assert obj["role"] == "lead" and obj["kind"] == "car" and obj["size"] == list(lead.box.size)
+    T = np.asarray(rec["frames"]["T_world_ego"][10]).reshape(4, 4)
+    np.testing.assert_allclose(T, spec.trajectory.T_world_ego_at_ns(rec["frames"]["timestamp_ns"][10]))
+    tr = anchor_trajectory(rec, 10)
+    ahead = lead.s_at(1.0) - spec.trajectory.s_at(1.0)
+    np.testing.assert_allclose(tr["objects"][0, 0, :3], [ahead, 0.0, 0.0], atol=1e-6)
+    ahead_1s = lead.s_at(2.0) - spec.trajectory.s_at(1.0)
+    np.testing.assert_allclose(tr["objects"][0, 10, :2], [ahead_1s, 0.0], atol=1e-6)
+
+
 def test_cruise_is_plain_constant_speed():
     spec, info = make_planning_scene(0, 0, "cruise")
     assert all(isinstance(m, ProfileMover) for m in spec.movers)  # no traffic but the scenario's own lead car
@@ -168,11 +216,19 @@ def test_brake_lights_show_in_the_tele_camera():
         rgb = render_camera(only, cam, only.base_timestamp_ns + int(round(t * 1e9)), (64, 96))[0].astype(int)
         return int(((rgb[..., 0] >= 240) & (rgb[..., 1] < 80)).sum())
 
-    assert glowing(t_b - 0.05) == 0 and glowing(t_b + 0.05) >= 10
+    assert t_b < 1.0 and glowing(t_b - 0.05) == 0 and glowing(1.0) >= 5  # lit at the first anchor, 14-26 m ahead
 
 
 def test_planning_set_is_byte_identical_and_labelled(tmp_path):
     cfg = PlanningDataConfig(scenes=2, seed=3, frames=61, image_hw=(16, 24), cameras=("CAM_FRONT_WIDE",))
+    anchors_only = write_planning_data(tmp_path / "c", PlanningDataConfig(
+        scenes=2, seed=3, frames=71, image_hw=(16, 24), cameras=("CAM_FRONT_WIDE",), anchor_stride=5,
+        render="anchors"), workers=1)
+    assert anchors_only["images"] == 2 * 3 and anchors_only["frames"] == 2 * 71  # 3 anchors imaged, 71 poses
+    doc_c = read_scenarios(tmp_path / "c")
+    assert [s["anchor_frames"] for s in doc_c["scenes"]] == [[10, 15, 20]] * 2
+    assert all(len(s["frames"]["T_world_ego"]) == 71 and s["rendered_frames"] == [10, 15, 20] for s in doc_c["scenes"])
+    assert len(list((tmp_path / "c" / "nuscenes" / "samples" / "CAM_FRONT_WIDE").iterdir())) == 6
 
     def tree(root):
         return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}

@@ -67,8 +67,10 @@ def generate_scene(
     with_depth: bool = True,
     spec: SceneSpec | None = None,
     extra: dict | None = None,
+    frames: Sequence[int] | None = None,
 ) -> list[Frame]:
-    """Render `n_frames` frames of the scene of `seed` (or of `spec`) into the rig (or the named cameras).
+    """Render `n_frames` frames of the scene of `seed` (or of `spec`) into the rig (or the named cameras);
+    `frames`: only these frame indices (each keeps its index and timestamp), e.g. a planning set's anchors.
 
     Returns tritool Frames: cameras in rig order, JPEG bytes, K for `image_hw` (H, W), T_ego_cam,
     T_world_ego at each camera's own timestamp, and the depth PNG in `depth_bytes` (`depth_scale` m/unit).
@@ -82,8 +84,10 @@ def generate_scene(
     scene = spec if spec is not None else make_scene(seed, name)
     name = name or scene.name
     cams = rig_cameras(cameras)
-    frames = []
-    for k in range(n_frames):
+    out = []
+    for k in (range(n_frames) if frames is None else frames):
+        if not 0 <= k < n_frames:
+            raise TritoolError(f"frame {k} is outside the scene's {n_frames} frames")
         ts = scene.frame_timestamp_ns(k)
         images = []
         for cam in cams:
@@ -109,7 +113,7 @@ def generate_scene(
                     source_ref=f"synthetic:{name}:frame={k}:{cam.name}",
                 )
             )
-        frames.append(
+        out.append(
             Frame(
                 scene=name,
                 frame_index=k,
@@ -119,7 +123,7 @@ def generate_scene(
                 source_ref=f"synthetic:{name}:seed={scene.seed}:frame={k}",
             )
         )
-    return frames
+    return out
 
 
 def generate_sample_scenes(
