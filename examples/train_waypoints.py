@@ -2,10 +2,11 @@
 
     python examples/train_waypoints.py runs/demo/tokens --steps 50 [--horizon 5]
 
-The tokens of one frame go through the benchmark's `TriplaneSensor` (tritool.tokens.TriplaneTokenizer: one
-linear layer per plane to D_AR, plus a learned embedding per token slot) into the same small LLaMA-style
-decoder, after which come the past-trajectory token and the trajectory tokens: each is 0.5 s of
-(acceleration, curvature), decoded to 10 Hz waypoints (tritool/bench/trajectory_tokens.py). `--horizon` is
+The tokens of one frame go through the benchmark's `TriplaneSensor` (tritool.policy.model: per-channel
+standardisation, tritool.tokens.TriplaneTokenizer's linear layer per plane to D_AR, a learned embedding per
+token slot, the token mixer) into the same small LLaMA-style decoder, after which come the past-trajectory
+token and the trajectory tokens: each is 0.5 s of (acceleration, curvature), decoded to 10 Hz waypoints
+(tritool/policy/trajectory_tokens.py). `--horizon` is
 the number of future waypoints (a multiple of 5; the bundled 8-frame scenes have 5 only for their first
 frames, so only those frames train). Loss: next-token cross-entropy; every 10 steps it also prints the L1
 of the greedy trajectory. The full benchmark, with held-out scenes and baselines, is `tritool bench policy`.
@@ -22,9 +23,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tritool.bench.policy_model import PAST_FEATURES, Policy, TriplaneSensor, lr_at, past_features  # noqa: E402
-from tritool.bench.prefill import DecoderSize  # noqa: E402
-from tritool.bench.trajectory_tokens import TrajectoryTokenizer  # noqa: E402
+from tritool.policy.decoder import DecoderSize  # noqa: E402
+from tritool.policy.model import PAST_FEATURES, Policy, TriplaneSensor, lr_at, past_features  # noqa: E402
+from tritool.policy.trajectory_tokens import TrajectoryTokenizer  # noqa: E402
 from tritool.tokens import TokenDataset  # noqa: E402
 from tritool.tokens.patchify import TokenLayout  # noqa: E402
 

@@ -55,35 +55,48 @@ def prefill_cmd(
 @bench_app.command("policy")
 def policy_cmd(
     work: Path = typer.Option(Path("runs/bench-policy"), help="Work folder: planning scenes, shards, autoencoder, "
-                                                              "token cache (reused only when their inputs match)."),
-    out_file: Optional[Path] = typer.Option(None, "--out", help="JSON result (default WORK/policy.json; .md table "
+                                                              "anchor cache (reused only when their inputs match)."),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="JSON result (default WORK/policy.json; .md tables "
                                                                  "and .png figure beside it)."),
     quick: bool = typer.Option(False, "--quick", help="CI smoke size (a minute; numbers mean nothing)."),
-    scenes: Optional[int] = typer.Option(None, help="Planning scenes (default 120)."),
-    heldout: Optional[int] = typer.Option(None, help="Held-out scenes, the last of the set (default 20)."),
+    scenes: Optional[int] = typer.Option(None, help="Planning scenes (default 400; the five scenarios in turn)."),
+    heldout: Optional[int] = typer.Option(None, help="Held-out scenes, the last of the set (default 100)."),
+    val: Optional[int] = typer.Option(None, help="Validation scenes before them (default 25)."),
+    anchor_stride: Optional[int] = typer.Option(None, help="Every n-th anchor frame of 10..20 (default 5: 3 per scene)."),
     seeds: Optional[str] = typer.Option(None, help="Policy seeds (default 0,1,2)."),
     steps: Optional[int] = typer.Option(None, help="Policy training steps (default 300)."),
+    batch: Optional[int] = typer.Option(None, help="Policy batch (default 8)."),
     ae_steps: Optional[int] = typer.Option(None, help="Autoencoder fit steps (default 600)."),
-    variants: Optional[str] = typer.Option(None, help="Subset of past,patch-160,tri-8-8-8,tri-8-8-8-half,"
-                                                      "tri-4-6-6,tri-4-6-6-half,flex-180."),
+    variants: Optional[str] = typer.Option(None, help="Comma-separated variants (default: the registry's default set; "
+                                                      "see tritool/policy/variants.py)."),
     grid: Optional[str] = typer.Option(None, help="Triplane grid Sx,Sy,Sz (default 48,48,24; 96,96,48 = the paper's)."),
     dim: Optional[int] = typer.Option(None, help="Policy width (default 64)."),
     layers: Optional[int] = typer.Option(None, help="Policy decoder layers (default 2)."),
+    mixer_layers: Optional[int] = typer.Option(None, help="Token-mixer layers every sensor variant gets (default 1)."),
     threads: Optional[int] = typer.Option(None, help="torch threads (1 is fastest on a busy 2-core machine)."),
     workers: Optional[int] = typer.Option(None, help="Processes rendering the planning scenes."),
 ):
-    """Train the same small autoregressive policy on past-only / patch / triplane / Flex tokens; score held-out scenes."""
+    """Train the same small autoregressive policy on past-only / patch / triplane / Flex tokens; score held-out scenes
+    against learning-free references, with scene-bootstrap intervals."""
+    from rich.markup import escape
+
     from tritool.bench.policy import PolicyBenchConfig, run_policy_bench, table_header, table_rows, write_outputs
     from tritool.errors import TritoolError
 
     with user_errors():
         cfg = PolicyBenchConfig.quick(work) if quick else PolicyBenchConfig(work=work)
-        for name, value in (("scenes", scenes), ("heldout", heldout), ("steps", steps), ("ae_steps", ae_steps),
-                            ("dim", dim), ("layers", layers), ("threads", threads), ("workers", workers)):
+        for name, value in (("scenes", scenes), ("heldout", heldout), ("val", val), ("anchor_stride", anchor_stride),
+                            ("ae_steps", ae_steps), ("threads", threads), ("workers", workers)):
             if value is not None:
-                if name not in ("threads", "workers") and value < 1:
+                if name not in ("threads", "workers", "val") and value < 1:
                     raise TritoolError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
                 setattr(cfg, name, value)
+        for name, value in (("steps", steps), ("batch", batch), ("dim", dim), ("layers", layers),
+                            ("mixer_layers", mixer_layers)):
+            if value is not None:
+                if value < (0 if name == "mixer_layers" else 1):
+                    raise TritoolError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+                setattr(cfg.policy, name, value)
         try:
             if seeds:
                 cfg.seeds = tuple(int(s) for s in split_list(seeds))
@@ -96,14 +109,14 @@ def policy_cmd(
         if variants:
             cfg.variants = tuple(split_list(variants))
         res = run_policy_bench(cfg, log=lambda m: console.print(m, highlight=False, markup=False))
-        for group in ("all", "vision"):
-            t = Table(title=f"held-out scenes ({group}), mean ± std over seeds {list(cfg.seeds)}")
+        for group in ("vision", "all"):
+            t = Table(title=f"held-out scenes ({group}): mean [95% scene-bootstrap interval], seeds {list(cfg.seeds)}")
             for col in table_header(res):
                 t.add_column(col)
             for row in table_rows(res, group):
-                t.add_row(*row)
+                t.add_row(*[escape(c) for c in row])
             out.print(t)
         paths = write_outputs(res, out_file or work / "policy.json")
-        console.print(shown(f"trained on {len(res['scenes']['trained'])} scenes, scored {len(res['scenes']['scored'])} "
+        console.print(shown(f"trained on {len(res['scenes']['train'])} scenes, scored {len(res['scenes']['test'])} "
                       f"held-out scenes; wall {res['wall_s']:.0f} s, CPU {res['cpu_s']:.0f} s; wrote "
                       f"{paths['json']}, {paths['table']}, {paths['figure']}"), soft_wrap=True)

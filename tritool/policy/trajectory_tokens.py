@@ -1,5 +1,5 @@
 """Future ego trajectories as discrete tokens (the paper's policy predicts trajectory tokens decoded to 10 Hz
-positions) and the displacement metrics of `tritool bench policy`.
+positions).
 
 Tokens. The future (future_steps waypoints at dt, ego frame at t0: x forward, y left) is cut into segments of
 `steps_per_token` waypoints. A token is one (acceleration, curvature) pair held over its segment; decoding
@@ -11,11 +11,6 @@ integrates a unicycle from the ego's state at t0 (position 0, heading 0, speed v
 so a token sequence is a trajectory at 10 Hz. Encoding is greedy and closed loop: each segment takes the token
 whose decoded waypoints come closest (sum of squared distances) to the ground truth from the state the
 previous tokens reached, so quantisation errors do not add up. token = accel_index * len(curvatures) + curvature_index.
-
-Metrics (waypoint k of the future is at t0 + (k + 1) dt):
-- ADE@T: mean over the waypoints up to T seconds of the L2 distance; FDE@T: the distance at T.
-- minADE_K@T: the smallest ADE@T among K sampled trajectories (each horizon takes its own minimum, as the
-  paper's formula: min_k (1/T) sum_t ||o_k^t - o^t||), minFDE_K@T likewise (`displacement_errors`).
 """
 
 from __future__ import annotations
@@ -23,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 DEFAULT_ACCELS = tuple(float(a) for a in np.linspace(-8.0, 4.0, 13))  # m/s^2, 1 m/s^2 apart
 DEFAULT_CURVATURES = (-0.05, -0.035, -0.025, -0.018, -0.012, -0.007, -0.003, -0.001, 0.0,
@@ -125,30 +119,3 @@ class TrajectoryTokenizer:
 def speed_at_t0(past_xy: np.ndarray, dt_s: float = 0.1) -> float:
     """Speed (m/s) from the last two past waypoints (past_xy (P+1, 2), the last one is t0)."""
     return float(np.linalg.norm(past_xy[-1] - past_xy[-2]) / dt_s)
-
-
-def horizon_steps(horizons_s, dt_s: float = 0.1) -> list[int]:
-    return [int(round(h / dt_s)) for h in horizons_s]
-
-
-def displacement_errors(pred: np.ndarray, gt: np.ndarray, horizons_s=(1.0, 3.0, 5.0), dt_s: float = 0.1) -> dict:
-    """pred (N, K, S, 2): K trajectories per case (K = 1: a single prediction), gt (N, S, 2) future waypoints
-    (waypoint k at t0 + (k + 1) dt).
-
-    Returns {"1s": {"ade": (N,), "fde": (N,)}, ...}: ADE@T / FDE@T of the best of the K at each horizon on
-    its own (with K = 1 the plain ADE / FDE; with K = 6 minADE_6 / minFDE_6)."""
-    pred = np.asarray(pred, dtype=np.float64)
-    gt = np.asarray(gt, dtype=np.float64)
-    if pred.ndim != 4 or gt.ndim != 3 or pred.shape[0] != gt.shape[0] or pred.shape[2:] != gt.shape[1:]:
-        raise ValueError(f"pred (N, K, S, 2) and gt (N, S, 2) do not fit: {pred.shape} vs {gt.shape}")
-    d = np.linalg.norm(pred - gt[:, None], axis=-1)  # (N, K, S)
-    out = {}
-    for h, n in zip(horizons_s, horizon_steps(horizons_s, dt_s)):
-        if n < 1 or n > d.shape[-1]:
-            raise ValueError(f"horizon {h} s is outside the {d.shape[-1]} future waypoints")
-        out[f"{h:g}s"] = {"ade": d[..., :n].mean(-1).min(1), "fde": d[..., n - 1].min(1)}
-    return out
-
-
-def as_tensor(tokens) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(tokens), dtype=torch.long)
