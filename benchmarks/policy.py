@@ -3,9 +3,10 @@
     python benchmarks/policy.py [--quick] [--work DIR] [--out r.json] [--threads 1]
 
 Trains the same small autoregressive policy on past-only, patch, triplane and Flex tokens (3 seeds) and scores
-held-out planning scenes; the baseline of the timing columns is the 160-patch-token policy in the same process.
---quick is the CI smoke size (numbers mean nothing); without it, the default size (~30 CPU minutes on an idle
-2-core machine, see README).
+held-out planning scenes against learning-free references (constant velocity, nearest-past futures) with
+scene-bootstrap intervals; the baseline of the timing columns is the 160-patch-token policy in the same process.
+--quick is the CI smoke size (numbers mean nothing); without it, the default size (README "Do the tokens drive?"
+states its cost as measured).
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ def main(argv=None) -> dict:
         cfg = PolicyBenchConfig.quick(work) if a.quick else PolicyBenchConfig(work=work)
         cfg.threads = a.threads
         res = run_policy_bench(cfg, log=lambda m: print(m, flush=True))
-        print(markdown_table(res, "all"))
         print(markdown_table(res, "vision"))
+        print(markdown_table(res, "all"))
         if a.out:
             write_outputs(res, a.out)
     return res

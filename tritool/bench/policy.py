@@ -424,15 +424,24 @@ def _ci(m: dict, scale: float = 1.0, digits: int = 2) -> str:
     return f"{scale * m['mean']:.{digits}f} [{scale * m['lo']:.{digits}f}, {scale * m['hi']:.{digits}f}]"
 
 
-def table_header(result: dict) -> list[str]:
+COMPACT = (0, 1, 5, 7, 9, 10, 12)  # the terminal's columns: variant, tokens, ADE@5s, collisions, minADE, vs past, ms
+
+
+def table_header(result: dict, compact: bool = False) -> list[str]:
     k = result["config"]["policy"]["samples"]
-    return ["variant", "tokens/step", "params sensor+mixer / total", "ADE@1s", "ADE@3s", "ADE@5s", "FDE@5s",
+    head = ["variant", "tokens/step", "params sensor+mixer / total", "ADE@1s", "ADE@3s", "ADE@5s", "FDE@5s",
             "collisions %", "NLL/token", f"minADE{k}@5s", "ΔADE@5s vs past", "ΔADE@5s vs patch-160",
             "ms/step (vs patch)"]
+    return [head[i] for i in COMPACT] if compact else head
 
 
-def table_rows(result: dict, group: str = "vision") -> list[list[str]]:
+def table_rows(result: dict, group: str = "vision", compact: bool = False) -> list[list[str]]:
     """Rows: the references first, then the variants; each metric mean [95% interval]."""
+    rows = _rows(result, group)
+    return [[r[i] for i in COMPACT] for r in rows] if compact else rows
+
+
+def _rows(result: dict, group: str) -> list[list[str]]:
     rows = []
     for name, r in result["references"].items():
         s = r["summary"].get(group)

@@ -111,12 +111,12 @@ def policy_cmd(
         res = run_policy_bench(cfg, log=lambda m: console.print(m, highlight=False, markup=False))
         for group in ("vision", "all"):
             t = Table(title=f"held-out scenes ({group}): mean [95% scene-bootstrap interval], seeds {list(cfg.seeds)}")
-            for col in table_header(res):
+            for col in table_header(res, compact=True):
                 t.add_column(col)
-            for row in table_rows(res, group):
+            for row in table_rows(res, group, compact=True):
                 t.add_row(*[escape(c) for c in row])
             out.print(t)
-        paths = write_outputs(res, out_file or work / "policy.json")
+        paths = write_outputs(res, out_file or work / "policy.json")  # the full tables are in the .md
         console.print(shown(f"trained on {len(res['scenes']['train'])} scenes, scored {len(res['scenes']['test'])} "
                       f"held-out scenes; wall {res['wall_s']:.0f} s, CPU {res['cpu_s']:.0f} s; wrote "
                       f"{paths['json']}, {paths['table']}, {paths['figure']}"), soft_wrap=True)

@@ -22,6 +22,10 @@ def sample_data_cmd(
     image_size: str = typer.Option("48x72", help="planning: rendered image size HxW."),
     cams: str = typer.Option("front", help="planning: front (the 4 front-facing cameras) or all (7)."),
     depth: bool = typer.Option(False, help="planning: also write ground-truth depth PNGs."),
+    anchor_stride: int = typer.Option(1, help="planning: every n-th anchor frame is an anchor (1: all of 10 .. "
+                                              "frames-51)."),
+    render: str = typer.Option("all", help="planning: all (images for every frame) or anchors (images for the anchor "
+                                           "frames only; every frame keeps its ego pose in scenarios.json)."),
     workers: Optional[int] = typer.Option(None, help="Processes rendering scenes (default: CPU count)."),
 ):
     """Ray-cast the procedural street scene into the 7-camera rig (nuScenes, MCAP, Waymo v2 layouts), or the
@@ -45,7 +49,8 @@ def sample_data_cmd(
         if cams not in ("front", "all"):
             raise TritoolError(f"--cams must be front or all, got {cams!r}")
         cfg = PlanningDataConfig(scenes=scenes, seed=seed, frames=frames, image_hw=parse_hw(image_size),
-                                 cameras=FRONT_CAMERAS if cams == "front" else CAMERA_NAMES, depth=depth)
+                                 cameras=FRONT_CAMERAS if cams == "front" else CAMERA_NAMES, depth=depth,
+                                 anchor_stride=anchor_stride, render=render)
         with progress() as bar:
             task = bar.add_task("render", total=scenes, info="")
             summary = write_planning_data(out, cfg, workers=workers,
