@@ -50,7 +50,8 @@ def test_bench_policy_quick_cli_and_export_bytes(tmp_path):
     assert res.exit_code == 0, res.output
     r = json.loads(out.read_text())
     assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 1000
-    assert list(r["variants"]) == list(default_variants())
+    assert list(r["variants"]) == list(PolicyBenchConfig.quick(work).variants)
+    assert set(default_variants()) <= set(r["variants"])
     train, val, test = r["scenes"]["train"], r["scenes"]["val"], r["scenes"]["test"]
     assert train and val and test and not (set(train) & set(test)) and not (set(val) & (set(train) | set(test)))
     assert r["scenes"]["autoencoder_trained_on"] == train

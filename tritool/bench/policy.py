@@ -49,12 +49,14 @@ REFERENCES = ("constant-velocity", "nearest-past", "nearest-past-hedge")
 @dataclass
 class PolicyBenchConfig:
     work: Path = Path("runs/bench-policy")
-    scenes: int = 400
-    heldout: int = 100  # the last scenes of the set (the five scenarios in turn: a multiple of 5 is balanced)
-    val: int = 25  # the scenes before them: the policies' validation scenes (a multiple of 5)
+    # Sizes chosen by measurement (README "Do the tokens drive?"): at 400 scenes every policy memorised its
+    # 825 training anchors (validation loss lowest after ~350 steps of 16); at 1500 it still improves at 1000.
+    scenes: int = 1500
+    heldout: int = 150  # the last scenes of the set (the five scenarios in turn: a multiple of 5 is balanced)
+    val: int = 50  # the scenes before them: the policies' validation scenes (a multiple of 5)
     data_seed: int = 0
     frames: int = 71
-    anchor_stride: int = 5  # anchors at frames 10, 15, 20 (t0 = 1.0, 1.5, 2.0 s); only they are rendered
+    anchor_stride: int = 10  # anchors at frames 10 and 20 (t0 = 1.0 and 2.0 s); only they are rendered
     image_hw: tuple[int, int] = (64, 96)  # rendered and autoencoder input size
     cameras: tuple[str, ...] = ("CAM_FRONT_WIDE", "CAM_FRONT_TELE", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
     grid: tuple[int, int, int] = (48, 48, 24)
@@ -64,8 +66,8 @@ class PolicyBenchConfig:
     ae_depth: float = 0.02  # weight of the depth L1 (metres) beside the RGB L1 (the scenes' depth labels)
     ae_overrides: list[str] = field(default_factory=list)
     variants: tuple[str, ...] = field(default_factory=default_variants)
-    seeds: tuple[int, ...] = (0, 1, 2)
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    seeds: tuple[int, ...] = (0,)  # one per variant fits the 45 CPU-minute budget; intervals are over scenes
+    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(steps=1000, batch=16))
     policy_workers: int | None = None  # processes training policies side by side (None: up to 2, the CPU count)
     bootstrap_draws: int = 4000
     timing_repeats: int = 5
@@ -75,8 +77,11 @@ class PolicyBenchConfig:
 
     @classmethod
     def quick(cls, work: Path) -> "PolicyBenchConfig":
-        """CI size: 15 scenes (5 held out, 5 validation), 1 anchor each, 1 camera, tiny images, a few steps."""
+        """CI size: 15 scenes (5 held out, 5 validation), 1 anchor each, 1 camera, tiny images, a few steps; one
+        variant of every sensor kind."""
         return cls(work=work, scenes=15, heldout=5, val=5, frames=61, image_hw=(24, 40), cameras=("CAM_FRONT_WIDE",),
+                   variants=("past", "patch-160", "tri-8-8-8-half", "tri-8-8-8-half-no-past", "tri-8-8-8-half-ft",
+                             "flex-180"),
                    ae_steps=2, seeds=(0,), policy=PolicyConfig(steps=2, batch=2, eval_every=1), policy_workers=1,
                    timing_repeats=1, bootstrap_draws=200, ae_overrides=["train.rays_per_step=256"])
 
@@ -270,6 +275,26 @@ def time_variants(models: dict, doc: dict, samples, cfg: PolicyBenchConfig) -> d
 
 
 # ----------------------------------------------------------------------------------------- the run
+class _StageClock:
+    """Wall and CPU seconds (this process + its finished children) of each stage: stages[name + "_s"] and
+    stages[name + "_cpu_s"]."""
+
+    def __init__(self, stages: dict):
+        self.stages = stages
+
+    @staticmethod
+    def _cpu() -> float:
+        return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                     resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+    def start(self) -> None:
+        self.t, self.c = time.perf_counter(), self._cpu()
+
+    def stop(self, name: str) -> None:
+        self.stages[f"{name}_s"] = time.perf_counter() - self.t
+        self.stages[f"{name}_cpu_s"] = self._cpu() - self.c
+
+
 def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print) -> dict:
     from tritool.bench.policy_data import (encode_anchors, ensure_autoencoder, ensure_planning_data, ensure_shards,
                                            fingerprint)
@@ -287,36 +312,37 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t_start = time.perf_counter()
-    stages = {}
+    stages: dict = {}
+    clock = _StageClock(stages)
     work = Path(cfg.work)
     work.mkdir(parents=True, exist_ok=True)
 
-    t = time.perf_counter()
+    clock.start()
     pcfg = PlanningDataConfig(scenes=cfg.scenes, seed=cfg.data_seed, frames=cfg.frames, image_hw=tuple(cfg.image_hw),
                               cameras=tuple(cfg.cameras), depth=cfg.ae_depth > 0, anchor_stride=cfg.anchor_stride,
                               render="anchors")
     data_dir, scen = ensure_planning_data(work, pcfg, cfg.workers, log)
-    stages["scenes_s"] = time.perf_counter() - t
+    clock.stop("scenes")
     splits = scene_splits(scen["scenes"], cfg.heldout, cfg.val)
     not_trained = splits["val"] + splits["test"]
 
-    t = time.perf_counter()
+    clock.start()
     h_data = data_dir.name.split("-", 1)[1]
     shards = ensure_shards(data_dir, work / f"shards-{fingerprint([h_data, not_trained])}", not_trained, log)
-    stages["ingest_s"] = time.perf_counter() - t
+    clock.stop("ingest")
 
-    t = time.perf_counter()
+    clock.start()
     fit_cfg = autoencoder_config(cfg, not_trained)
     run = work / f"ae-{fingerprint([h_data, fit_config_to_dict(fit_cfg)])}"
     ckpt = ensure_autoencoder(shards, run, fit_cfg, not_trained, log)
-    stages["autoencoder_s"] = time.perf_counter() - t
+    clock.stop("autoencoder")
 
-    t = time.perf_counter()
+    clock.start()
     lift = any(get_variant(v).sensor == "triplane-ft" for v in cfg.variants)
     anchors_path = work / f"anchors-{fingerprint([run.name, cfg.anchor_stride, lift])}.pt"
     doc = encode_anchors(ckpt, shards, scen["scenes"], anchors_path, log, lift_state=lift)
     doc = {**doc, "shards": str(shards)}
-    stages["encode_s"] = time.perf_counter() - t
+    clock.stop("encode")
 
     tokenizer = TrajectoryTokenizer()
     samples = Samples(doc, splits, tokenizer)
@@ -331,7 +357,7 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     truth = score(samples, {"greedy": samples.future[te]}, EGO_FOOTPRINT)
     floor = score(samples, {"greedy": tokenizer.decode(samples.tokens[te].numpy(), samples.v0[te])}, EGO_FOOTPRINT)
 
-    t = time.perf_counter()
+    clock.start()
     job_cfg = cfg.to_dict()
     if cfg.threads is None and _pool_size(cfg.policy_workers) > 1:
         job_cfg["threads"] = 1  # one thread per worker: more would oversubscribe the cores the pool already fills
@@ -345,7 +371,7 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
         log(f"policy {res['name']} seed {res['seed']}: loss {info['first_loss']:.2f} -> {info['final_loss']:.2f} in "
             f"{info['train_s']:.0f} s (kept step {info['best_step']}); held-out vision ADE@5s "
             f"{m['ade@5s'][vis].mean():.2f} m, collisions {100 * m['collision'][vis].mean():.0f}%")
-    stages["policies_s"] = time.perf_counter() - t
+    clock.stop("policies")
 
     per_anchor = {}
     results: dict = {}
@@ -375,11 +401,11 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     references["truth"] = {"summary": group_summary(truth, scenes_te, groups, None, draws)}
     references["trajectory-tokens"] = {"summary": group_summary(floor, scenes_te, groups, None, draws)}
 
-    t = time.perf_counter()
+    clock.start()
     timing = time_variants(models, doc, samples, cfg)
     for name in results:
         results[name]["timing"] = timing[name]
-    stages["timing_s"] = time.perf_counter() - t
+    clock.stop("timing")
     usage = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     counts = {g: int(m.sum()) for g, m in groups.items()}
     return {

@@ -40,18 +40,21 @@ class Variant:
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("past", "none", about="past trajectory only"),
     Variant("patch-160", "patch", about="160 pooled image-encoder tokens per camera"),
-    Variant("patch-160-no-past", "patch", past=False, about="patch-160 with the current speed instead of the past"),
-    Variant("tri-8-8-8", "triplane", (8, 8, 8), default=False, about="frozen triplane tokens, full planes"),
     Variant("tri-8-8-8-half", "triplane", (8, 8, 8), True, about="frozen triplane tokens, halfplane"),
-    Variant("tri-4-6-6", "triplane", (4, 6, 6), default=False, about="frozen triplane tokens, full planes"),
-    Variant("tri-4-6-6-half", "triplane", (4, 6, 6), True, about="frozen triplane tokens, halfplane"),
-    Variant("tri-8-8-8-half-no-past", "triplane", (8, 8, 8), True, past=False, default=False,
+    Variant("tri-8-8-8-half-no-past", "triplane", (8, 8, 8), True, past=False,
             about="tri-8-8-8-half with the current speed instead of the past"),
-    Variant("tri-8-8-8-half-ft", "triplane-ft", (8, 8, 8), True,
+    # opt-in (--variants): beyond the default run's 45 CPU-minute budget
+    Variant("patch-160-no-past", "patch", past=False, default=False,
+            about="patch-160 with the current speed instead of the past"),
+    Variant("tri-8-8-8", "triplane", (8, 8, 8), default=False, about="frozen triplane tokens, full planes"),
+    Variant("tri-4-6-6", "triplane", (4, 6, 6), default=False, about="frozen triplane tokens, full planes"),
+    Variant("tri-4-6-6-half", "triplane", (4, 6, 6), True, default=False, about="frozen triplane tokens, halfplane"),
+    Variant("tri-8-8-8-half-ft", "triplane-ft", (8, 8, 8), True, default=False,
             about="halfplane triplane whose last lifting set trains with the policy"),
     Variant("tri-4-6-6-half-ft", "triplane-ft", (4, 6, 6), True, default=False,
             about="halfplane triplane whose last lifting set trains with the policy"),
-    Variant("flex-180", "flex", (8, 8, 8), True, about="Flex: 180 scene queries over all patch tokens, trained"),
+    Variant("flex-180", "flex", (8, 8, 8), True, default=False,
+            about="Flex: 180 scene queries over all patch tokens, trained"),
 )}
 
 
