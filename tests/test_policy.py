@@ -318,3 +318,31 @@ def test_registry_adding_a_variant_is_one_entry():
     assert counts == {"past": 0, "patch-160": 640, "patch-160-no-past": 640, "tri-8-8-8": 288, "tri-8-8-8-half": 180,
                       "tri-4-6-6": 704, "tri-4-6-6-half": 416, "tri-8-8-8-half-no-past": 180,
                       "tri-8-8-8-half-ft": 180, "tri-4-6-6-half-ft": 416, "flex-180": 180}
+
+
+def test_fine_tuned_triplane_sensor_starts_from_the_frozen_planes():
+    """TriplaneFtSensor on cached query states gives the frozen TriplaneSensor's tokens at the start, and only
+    the lifting's last set and output layers (plus the token layer) train."""
+    from tests.model.test_lifting import GRID, H, W, _lifting, _rig
+    from tritool.model.triplane import Triplane
+    from tritool.policy.model import TriplaneFtSensor, TriplaneSensor
+    from tritool.tokens.patchify import TokenLayout
+
+    lift = _lifting()
+    torch.manual_seed(1)
+    feats = torch.randn(2, 3, 5, 8, 12)
+    K, T = _rig(3)
+    K, T = K.expand(2, -1, -1, -1), T.expand(2, -1, -1, -1)
+    layout = TokenLayout(GRID.shape, (2, 2, 2), True, 12)
+    stats = {p: (torch.randn(12), torch.rand(12) + 0.5) for p in ("xy", "xz", "yz")}
+    ft = TriplaneFtSensor(lift, 1, (H, W), layout, 8, stats)
+    frozen = TriplaneSensor(layout, 8, stats)
+    frozen.tokenizer.load_state_dict(ft.tokenizer.state_dict())
+    with torch.no_grad():
+        planes = Triplane(*lift(feats, K, T, (H, W)))
+        states = lift.query_states(feats, K, T, (H, W), 1)
+        torch.testing.assert_close(ft.embed((states, feats, K, T)), frozen.embed(planes), atol=1e-5, rtol=1e-5)
+    trained = {n for n, p in ft.named_parameters() if p.requires_grad}
+    assert trained and all(n.startswith(("lifting.sets.1.", "lifting.out_", "tokenizer.")) for n in trained)
+    assert any(n.startswith("lifting.sets.1.") for n in trained)
+    assert not any(n.startswith(("lifting.sets.0.", "lifting.pos_mlp")) for n in trained)

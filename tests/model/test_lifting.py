@@ -258,6 +258,28 @@ def test_chunked_equals_unchunked(variant):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("variant", ["pillar", "grid"])
+def test_continuing_from_cached_query_states_equals_one_pass(variant):
+    """forward(start=(k, query_states(k))) runs only sets k.. and gives forward()'s planes (what a policy that
+    fine-tunes the last set starts from); chunk sizes need not match."""
+    lift = _lifting(variant=variant, sets=3)
+    torch.manual_seed(5)
+    feats = torch.randn(2, 3, 5, 8, 12)
+    K, T = _rig(3)
+    K, T = K.expand(2, -1, -1, -1), T.expand(2, -1, -1, -1)
+    full = lift(feats, K, T, (H, W))
+    for k in (0, 1, 2):
+        lift.cfg.query_chunk = 100000
+        states = lift.query_states(feats, K, T, (H, W), k)
+        assert states.shape == (2, lift.num_queries, 16)
+        lift.cfg.query_chunk = 11
+        for a, b in zip(full, lift(feats, K, T, (H, W), start=(k, states))):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    # the states really are the input of set k: perturbing them changes the planes
+    bumped = lift(feats, K, T, (H, W), start=(2, lift.query_states(feats, K, T, (H, W), 2) + 0.5))
+    assert (bumped.xy - full.xy).abs().max() > 1e-3
+
+
 def test_same_weights_any_camera_count_and_resolution():
     lift = _lifting()
     shapes = set()
