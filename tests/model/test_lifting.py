@@ -328,7 +328,7 @@ def test_plane_bookkeeping_means_along_the_collapsed_axis(variant, monkeypatch):
     else:
         code = torch.cat([torch.arange(Sx * Sy), 1000 + torch.arange(Sx * Sz), 2000 + torch.arange(Sy * Sz)]).float()
 
-    def fake_chunk(s, e, values, K, T_ego_cam, image_hw):
+    def fake_chunk(s, e, values, K, T_ego_cam, image_hw, sets=slice(None), q0=None):
         out = torch.zeros(K.shape[0], e - s, 16)
         out[..., 0] = code[s:e]
         return out
