@@ -318,6 +318,13 @@ def test_registry_adding_a_variant_is_one_entry():
     assert counts == {"past": 0, "patch-160": 640, "patch-160-no-past": 640, "tri-8-8-8": 288, "tri-8-8-8-half": 180,
                       "tri-4-6-6": 704, "tri-4-6-6-half": 416, "tri-8-8-8-half-no-past": 180,
                       "tri-8-8-8-half-ft": 180, "tri-4-6-6-half-ft": 416, "flex-180": 180}
+    # an ablation names the variant it changes one thing of (the benchmark pairs the two)
+    bases = {n: v.base for n, v in registry.VARIANTS.items() if v.base}
+    assert bases == {"tri-8-8-8-half-no-past": "tri-8-8-8-half", "patch-160-no-past": "patch-160",
+                     "tri-8-8-8-half-ft": "tri-8-8-8-half", "tri-4-6-6-half-ft": "tri-4-6-6-half"}
+    for n, b in bases.items():
+        v, w = registry.VARIANTS[n], registry.VARIANTS[b]
+        assert (v.paper_patch, v.halfplane) == (w.paper_patch, w.halfplane) and w.base is None
 
 
 def test_fine_tuned_triplane_sensor_starts_from_the_frozen_planes():

@@ -68,6 +68,9 @@ def test_bench_policy_quick_cli_and_export_bytes(tmp_path):
         assert v["timing"]["total_ms"] > 0 and list(v["seeds"]) == ["0"]
     assert r["variants"]["patch-160"]["timing"]["ratio_vs_patch"] == pytest.approx(1.0)
     assert r["variants"]["past"]["params"]["mixer"] == 0
+    for name in ("tri-8-8-8-half-no-past", "tri-8-8-8-half-ft"):  # ablations are paired with their base
+        d = r["variants"][name]["paired"]["tri-8-8-8-half"]["vision"]["ade@5s"]
+        assert d["lo"] <= d["mean"] <= d["hi"]
     mixers = {r["variants"][n]["params"]["mixer"] for n in r["variants"] if n != "past"}
     assert len(mixers) == 1  # the same token mixer for every sensor variant
     # a rerun reuses every stage (scenes, shards, autoencoder, anchors) and scores the same way

@@ -16,7 +16,8 @@ autoencoder and the policies train on the rest.
 Scored per held-out anchor (tritool.policy.evaluate): greedy ADE/FDE at 1/3/5 s, minADE_K / minFDE_K of K
 samples, the collision of the greedy trajectory's swept ego footprint with the scenario's lead car or barrier,
 and the teacher-forced NLL per trajectory token. Uncertainty: scene-level bootstrap over the held-out scenes
-(seeds averaged per anchor first), and paired differences against past-only, patch-160 and the learning-free
+(seeds averaged per anchor first), and paired differences against past-only, patch-160, the variant an
+ablation is based on (`Variant.base`: the frozen or with-past one) and the learning-free
 references (tritool.policy.references: constant velocity, the nearest-past training future, and for minADE the
 nearest-past hedge over the 6 future modes) on the same scenes. Timing: tokenizer (image encoder + lifting,
 or + pooling, + the sensor path up to the decoder) and prefill (the decoder over sensor + past tokens), batch 1,
@@ -391,7 +392,7 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
                                    for s in cfg.seeds}}
     for name in cfg.variants:
         paired = {}
-        for other in ("past", "patch-160"):
+        for other in dict.fromkeys(("past", "patch-160", get_variant(name).base)):
             if other in per_anchor and other != name:
                 paired[other] = paired_summary(per_anchor[name], per_anchor[other], scenes_te, groups, PAIRED, draws)
         for other in REFERENCES:

@@ -35,6 +35,7 @@ class Variant:
     past: bool = True  # False: the no-past ablation (the current speed only)
     default: bool = True  # in the default run (the others are opt-in with --variants)
     about: str = ""
+    base: str | None = None  # the variant this one ablates (paired with it when both run)
 
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
@@ -42,17 +43,17 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("patch-160", "patch", about="160 pooled image-encoder tokens per camera"),
     Variant("tri-8-8-8-half", "triplane", (8, 8, 8), True, about="frozen triplane tokens, halfplane"),
     Variant("tri-8-8-8-half-no-past", "triplane", (8, 8, 8), True, past=False,
-            about="tri-8-8-8-half with the current speed instead of the past"),
+            about="tri-8-8-8-half with the current speed instead of the past", base="tri-8-8-8-half"),
     # opt-in (--variants): beyond the default run's 45 CPU-minute budget
     Variant("patch-160-no-past", "patch", past=False, default=False,
-            about="patch-160 with the current speed instead of the past"),
+            about="patch-160 with the current speed instead of the past", base="patch-160"),
     Variant("tri-8-8-8", "triplane", (8, 8, 8), default=False, about="frozen triplane tokens, full planes"),
     Variant("tri-4-6-6", "triplane", (4, 6, 6), default=False, about="frozen triplane tokens, full planes"),
     Variant("tri-4-6-6-half", "triplane", (4, 6, 6), True, default=False, about="frozen triplane tokens, halfplane"),
     Variant("tri-8-8-8-half-ft", "triplane-ft", (8, 8, 8), True, default=False,
-            about="halfplane triplane whose last lifting set trains with the policy"),
+            about="halfplane triplane whose last lifting set trains with the policy", base="tri-8-8-8-half"),
     Variant("tri-4-6-6-half-ft", "triplane-ft", (4, 6, 6), True, default=False,
-            about="halfplane triplane whose last lifting set trains with the policy"),
+            about="halfplane triplane whose last lifting set trains with the policy", base="tri-4-6-6-half"),
     Variant("flex-180", "flex", (8, 8, 8), True, default=False,
             about="Flex: 180 scene queries over all patch tokens, trained"),
 )}
