@@ -32,6 +32,10 @@ def sample_data_cmd(
     cams: Optional[str] = typer.Option(None, help="front (the 4 front-facing cameras) or all (7); default: front "
                                                   "for planning, all for dgp."),
     depth: bool = typer.Option(False, help="planning: also write ground-truth depth PNGs."),
+    anchor_stride: int = typer.Option(1, help="planning: every n-th anchor frame is an anchor (1: all of 10 .. "
+                                              "frames-51)."),
+    render: str = typer.Option("all", help="planning: all (images for every frame) or anchors (images for the anchor "
+                                           "frames only; every frame keeps its ego pose in scenarios.json)."),
     workers: Optional[int] = typer.Option(None, help="Processes rendering scenes (default: CPU count)."),
 ):
     """Ray-cast the procedural street scene into the 7-camera rig (nuScenes, MCAP, Waymo v2 layouts), or the
@@ -77,7 +81,8 @@ def sample_data_cmd(
             return
         scenes, frames, image_size = scenes or 120, frames or 71, image_size or "48x72"
         cfg = PlanningDataConfig(scenes=scenes, seed=seed, frames=frames, image_hw=parse_hw(image_size),
-                                 cameras=FRONT_CAMERAS if cams == "front" else CAMERA_NAMES, depth=depth)
+                                 cameras=FRONT_CAMERAS if cams == "front" else CAMERA_NAMES, depth=depth,
+                                 anchor_stride=anchor_stride, render=render)
         with progress() as bar:
             task = bar.add_task("render", total=scenes, info="")
             summary = write_planning_data(out, cfg, workers=workers,
