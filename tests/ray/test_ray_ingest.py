@@ -89,3 +89,19 @@ def test_unit_error_is_one_line_naming_the_unit(ray_cluster, tmp_path):
     line = e.value.one_line()
     assert line == "scene-b/calib.json: unit 'b' (Ray): calibration has a NaN"
     assert not list((tmp_path / "o").glob("b-*")) and not (tmp_path / "o" / "parts" / "b.json").exists()
+
+
+def test_killed_actor_is_restarted_and_its_unit_redone(ray_cluster, tmp_path):
+    """The actor pool export-tokens runs on: an actor SIGKILLed mid-unit is restarted (its load runs again) and
+    the unit retried; every unit ends with one record."""
+    from tests.ray.sources import load_counting, unit_killing_once
+    from tritool.data.sources.base import Unit
+    from tritool.ray.runner import run_units_on_actors
+
+    log, marker = tmp_path / "loads", tmp_path / "killed"
+    units = [Unit(id=u) for u in ("a", "b", "c")]
+    records = run_units_on_actors(units, lambda u: None, unit_killing_once, lambda u: (u.id, "b", str(marker)), 1,
+                                  load=load_counting, load_args=(str(log),))
+    assert sorted(records) == ["a", "b", "c"] and marker.exists()
+    starts = log.read_text().split()
+    assert len(starts) == 2 and records["a"]["pid"] == int(starts[0]) and records["b"]["pid"] == int(starts[1])
