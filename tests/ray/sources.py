@@ -14,7 +14,8 @@ class KillOnceSource(FakeSource):
     `kill_after` frames, the first time only (`marker` records the try); each try appends its pid to
     `marker`."""
 
-    selection_options = FakeSource.selection_options + ("kill_unit", "kill_after", "marker")
+    # Fault injection, not an option of what a unit holds (the fingerprint; older Sources read it from here).
+    selection_options = getattr(FakeSource, "selection_options", ()) + ("kill_unit", "kill_after", "marker")
 
     def __init__(self, scenes=("a", "b", "c"), n=3, kill_unit="b", kill_after=2, marker="."):
         super().__init__(scenes=scenes, n=n)
