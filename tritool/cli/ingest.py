@@ -58,10 +58,6 @@ def ingest_cmd(
             options["tolerance_ms"] = tolerance_ms
         if max_chunk_mb is not None:
             options["max_chunk_mb"] = max_chunk_mb
-        if engine == "ray":
-            from tritool.ray.runner import require_absolute
-
-            require_absolute(ray_address, SOURCE=source, **{"--out": out})
         src = open_source(source, format, **{k: v for k, v in options.items() if v is not None})
         if format == "auto":
             console.print(shown("detected layout: ", (src.format, "bold"), f" ({source})"), soft_wrap=True)

@@ -368,6 +368,10 @@ def ingest(
         for name in (u.id, *u.scenes, *map(str, u.files)):
             require_utf8(name, f"name '{printable(name)}'", u.files[0] if u.files else source.path)
     mine = select_part(units, opts.part)
+    if opts.engine == "ray":
+        from tritool.ray.runner import require_absolute
+
+        require_absolute(opts.ray_address, SOURCE=source.path, **{"--out": out_dir})
     run = run_fingerprint(source, opts)
     with unit_runner(opts) as runner, output_folder(out_dir, MANIFEST, FORMAT_NAME):
         # Finished units keep their part records if this fails (a rerun resumes); nothing else is left.
