@@ -74,10 +74,6 @@ def ingest_cmd(
             if not sep or not name.strip():
                 raise TritoolError(f"--source-option must look like NAME=VALUE, got {kv!r}")
             given[name.strip()] = (value, f"--source-option {name.strip()}")
-        if engine == "ray":
-            from tritool.ray.runner import require_absolute
-
-            require_absolute(ray_address, SOURCE=source, **{"--out": out})
         src = open_source(source, format, {k: v for k, (v, _) in given.items()},
                           given_as={k: flag for k, (_, flag) in given.items()})
         if format == "auto":
