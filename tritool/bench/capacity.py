@@ -454,7 +454,8 @@ def markdown(result: dict) -> str:
                 continue
             cells.append("-" if e is None else f"{_fmt(e['psnr_mean'])} / {_fmt(e['ssim_mean'], 3)}"
                          + (f" ({e['images']} img)" if method == "previous_frame" else ""))
-        n = next((e["frame_count"] for e in s if e["frames"] == frame_set and e["method"] == method), 0)
+        n = next((e["frame_count"] for e in s if e["frames"] == frame_set and e["method"] == method),
+                 next((e["frame_count"] for e in s if e["frames"] == frame_set), 0))  # an exact equal budget: no rows
         return f"| {label} | {'train' if frame_set == 'train' else 'held out'} ({n}) | " + " | ".join(cells) + \
             f" | {steps} | {cpu} |"
 
