@@ -81,7 +81,7 @@ def _time_resume(src: Path, out: Path, fmt: str, workers: int) -> dict:
     shards: what the rerun would cost if it verified every shard's sha256 (records from pool workers
     are re-hashed; those written after their shards' fsync are size-checked)."""
     from tritool.data.ingest import IngestOptions, ingest
-    from tritool.data.shards import sha256_file
+    from tritool.store.writer import sha256_file
     from tritool.data.sources import open_source
 
     t0 = time.perf_counter()

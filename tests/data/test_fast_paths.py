@@ -9,8 +9,8 @@ import pytest
 from tests.data.fixtures import FakeSource
 from tests.data.io_frames import make_frames
 from tritool.data.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardWriter, sha256_file
 from tritool.data.validate import frame_problems, pose_problems
+from tritool.store.writer import ShardWriter, sha256_file
 
 
 def test_part_records_and_manifest_are_plain_json(tmp_path):
@@ -114,10 +114,11 @@ def test_nuscenes_frames_do_not_share_calibration_arrays(repo_root):
 
 def test_everything_fsynced_before_the_manifest(tmp_path, monkeypatch):
     import tritool.data.shards as shards
+    import tritool.store.writer as writer
 
     events = []
-    real_fsync, real_write = shards._fsync_path, shards.write_json_atomic
-    monkeypatch.setattr(shards, "_fsync_path", lambda p: (events.append(("fsync", p.name)), real_fsync(p)))
+    real_fsync, real_write = writer._fsync_path, shards.write_json_atomic
+    monkeypatch.setattr(writer, "_fsync_path", lambda p: (events.append(("fsync", p.name)), real_fsync(p)))
     monkeypatch.setattr(shards, "write_json_atomic",
                         lambda p, data, **kw: (events.append(("write", p.name)), real_write(p, data, **kw)))
     m = ingest(FakeSource(n=2), tmp_path, IngestOptions(command="t"))
@@ -130,7 +131,7 @@ def test_background_write_error_surfaces_and_abort_leaves_nothing(tmp_path, monk
     """A failure in the shard writer's thread (disk full, say) is raised in the caller, by the next
     write() or by close(), as one line naming the shard; abort() then removes every shard of the unit,
     renamed or not."""
-    import tritool.data.shards as shards
+    import tritool.store.writer as shards
     from tritool.errors import TritoolError
 
     real = shards._write_batch
@@ -184,7 +185,7 @@ def test_shard_sha256_without_mmap(tmp_path, monkeypatch):
     """On a file system that cannot map files the writer reads each batch back instead: same digest."""
     import mmap
 
-    import tritool.data.shards as shards
+    import tritool.store.writer as shards
 
     def no_mmap(*args, **kwargs):
         raise OSError(19, "No such device")
@@ -202,7 +203,7 @@ def test_shard_sha256_without_mmap(tmp_path, monkeypatch):
 
 
 def test_failing_fsync_before_the_manifest_is_one_line_and_no_manifest(tmp_path, monkeypatch):
-    import tritool.data.shards as shards
+    import tritool.store.writer as shards
     from tritool.errors import TritoolError
 
     real = shards._fsync_path
@@ -223,10 +224,10 @@ def test_unit_finishing_behind_the_next_ones_fails_cleanly(tmp_path, monkeypatch
     units are read, at most UNITS_BEHIND (2) behind. A disk failure in that finish is one line naming the
     shard; the failing unit leaves no shard and no part record, the units read meanwhile are finished
     properly, and a rerun redoes only the failed unit and those never started."""
-    import tritool.data.shards as shards
-    from tritool.data.ingest import UNITS_BEHIND
-    from tritool.data.shards import read_part
+    import tritool.store.writer as shards
     from tritool.errors import TritoolError
+    from tritool.store.parts import read_part
+    from tritool.store.units import UNITS_BEHIND
 
     assert UNITS_BEHIND == 2
     real = shards._finish_shard
@@ -256,7 +257,7 @@ def test_unit_finishing_behind_the_next_ones_fails_cleanly(tmp_path, monkeypatch
 def test_reading_error_waits_for_the_unit_behind(tmp_path):
     """A unit that fails while reading raises at once, and the unit finishing behind it still ends with
     its part record (a rerun skips it)."""
-    from tritool.data.shards import read_part
+    from tritool.store.parts import read_part
     from tritool.errors import TritoolError
 
     src = FakeSource(scenes=("a", "b"), n=2, fail_scene="b", fail_after=1, fail_with=lambda: TritoolError("bad frame"))
@@ -313,13 +314,14 @@ def test_part_record_follows_its_shards_fsync_and_resume_trusts_it(tmp_path, mon
     mark (older runs) are still re-hashed, and a shard of another size is redone either way."""
     import json as _json
 
-    import tritool.data.shards as shards
-    from tritool.data.shards import part_path, read_part
+    import tritool.store.parts as parts
+    import tritool.store.writer as writer
+    from tritool.store.parts import part_path, read_part
 
     events = []
-    real_fsync, real_write = shards._fsync_path, shards.write_json_atomic
-    monkeypatch.setattr(shards, "_fsync_path", lambda p: (events.append(("fsync", p.name)), real_fsync(p)))
-    monkeypatch.setattr(shards, "write_json_atomic",
+    real_fsync, real_write = writer._fsync_path, parts.write_json_atomic
+    monkeypatch.setattr(writer, "_fsync_path", lambda p: (events.append(("fsync", p.name)), real_fsync(p)))
+    monkeypatch.setattr(parts, "write_json_atomic",
                         lambda p, data, **kw: (events.append(("write", p.name)), real_write(p, data, **kw)))
     ingest(FakeSource(scenes=("a", "b"), n=3), tmp_path, IngestOptions(command="t", max_shard_bytes=2500))
     for unit in "ab":
@@ -328,13 +330,13 @@ def test_part_record_follows_its_shards_fsync_and_resume_trusts_it(tmp_path, mon
         written = events.index(("write", f"{unit}.json"))
         assert all(events.index(("fsync", s["file"])) < written for s in rec["shards"])
 
-    monkeypatch.setattr(shards, "sha256_file", lambda p: pytest.fail(f"re-hashed {p}"))
+    monkeypatch.setattr(parts, "sha256_file", lambda p: pytest.fail(f"re-hashed {p}"))
     assert read_part(tmp_path, "a") is not None
     shard = tmp_path / _json.loads(part_path(tmp_path, "a").read_text())["shards"][0]["file"]
     shard.write_bytes(shard.read_bytes() + b"x")
     assert read_part(tmp_path, "a") is None  # size changed
 
-    monkeypatch.setattr(shards, "sha256_file", sha256_file)
+    monkeypatch.setattr(parts, "sha256_file", sha256_file)
     rec = _json.loads(part_path(tmp_path, "b").read_text())
     del rec["shards_fsynced"]
     part_path(tmp_path, "b").write_text(_json.dumps(rec))
@@ -348,7 +350,7 @@ def test_part_record_follows_its_shards_fsync_and_resume_trusts_it(tmp_path, mon
 
 def test_part_record_write_failure_is_one_line_and_leaves_nothing_of_the_unit(tmp_path, monkeypatch):
     import tritool.data.ingest as ingest_mod
-    from tritool.data.shards import read_part
+    from tritool.store.parts import read_part
     from tritool.errors import TritoolError
 
     real = ingest_mod.write_part

@@ -10,7 +10,9 @@ from tests.data.fixtures import FakeSource, make_frame
 from tritool.cli.app import app
 from tritool.data.ingest import IngestOptions, ingest, merge_manifests
 from tritool.data.schema import FRAME_SCHEMA, schema_as_json
-from tritool.data.shards import ShardSet, ShardWriter, assign_splits, frame_to_row, row_to_frame
+from tritool.data.schema import frame_to_row, row_to_frame
+from tritool.data.shards import ShardSet, assign_splits
+from tritool.store.writer import ShardWriter
 from tritool.data.sources import open_source
 from tritool.errors import TritoolError
 

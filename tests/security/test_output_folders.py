@@ -13,7 +13,8 @@ from tests.data.fixtures import FakeSource, make_frame
 from tritool.atomic import remove_stale_tmp, tmp_name
 from tritool.cli.app import app
 from tritool.data.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet, ShardWriter
+from tritool.data.shards import ShardSet
+from tritool.store.writer import ShardWriter
 from tritool.errors import TritoolError
 
 runner = CliRunner()

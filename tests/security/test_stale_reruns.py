@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource
 from tritool.cli.app import app
 from tritool.data.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet, read_part
+from tritool.data.shards import ShardSet
+from tritool.store.parts import read_part
 from tritool.errors import TritoolError
 
 runner = CliRunner()
@@ -113,7 +114,7 @@ def test_changed_source_file_is_refused(repo_root, tmp_path):
 
 
 def test_fingerprint_difference_names_the_first_option():
-    from tritool.data.shards import fingerprint_difference
+    from tritool.store.parts import fingerprint_difference
 
     a = {"format": "f/1", "source_format": "nuscenes", "options": {"cameras": None, "sweeps": False}, "inputs": "x"}
     assert fingerprint_difference(a, dict(a)) is None

@@ -97,7 +97,8 @@ def encode_anchors(ckpt: Path, shards: Path, scenes: list[dict], out: Path, log,
     cached in `out` (torch.save of tensors, lists and numbers; read back with weights_only=True)."""
     from tritool.atomic import atomic_path
     from tritool.data.dataset import frame_loader
-    from tritool.data.shards import ShardSet, sha256_file
+    from tritool.data.shards import ShardSet
+    from tritool.store.writer import sha256_file
     from tritool.synthetic.planning import anchor_trajectory
     from tritool.engine.checkpoint import load_model
     from tritool.tokens.encode import encode_frames

@@ -54,7 +54,8 @@ def ingest_cmd(
     cpus_per_unit: float = typer.Option(1.0, "--cpus-per-unit", help="--engine ray: CPUs reserved per unit."),
 ):
     """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
-    from tritool.data.ingest import IngestOptions, ingest, parse_part
+    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.store.units import parse_part
     from tritool.data.sources import open_source
     from tritool.errors import TritoolError
 

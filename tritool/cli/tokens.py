@@ -83,7 +83,7 @@ def export_cmd(
                                          "(with --device cuda)."),
 ):
     """Encode every frame into a triplane and write token shards + tokens_manifest.json."""
-    from tritool.data.ingest import parse_part
+    from tritool.store.units import parse_part
     from tritool.tokens.export import ExportOptions, export_tokens
 
     with user_errors():

@@ -2,7 +2,9 @@
 
 Resumable (finished units are skipped), parallel over units (--workers), partitionable (--part K/N
 takes every N-th unit, so N machines share one dataset; `merge_manifests` joins them), or spread over a Ray
-cluster (--engine ray: each unit a Ray task running the same `run_unit`, tritool/ray/runner.py).
+cluster (--engine ray: each unit a Ray task running the same `run_unit`, tritool/ray/runner.py). The
+resumable-output machinery (shard writer, part records, output folder, units and their runner) is
+`tritool.store`'s; what is left here is what ingest alone does with frames.
 
 A rerun reuses a unit only if its part record's fingerprint (unit_fingerprint: the unit's source files'
 sizes and modification times, the source's format, path and options, every ingest option that changes
@@ -13,15 +15,12 @@ fails at once) and must be new, empty, or a tritool shards folder.
 
 from __future__ import annotations
 
-import contextlib
-import functools
 import hashlib
 import json
-import multiprocessing
 import os
 import shlex
 import sys
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed, wait
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -31,31 +30,31 @@ from tritool.data.frame import Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION
 from tritool.data.shards import (
-    DEFAULT_MAX_SHARD_BYTES,
     MANIFEST,
-    PARTS,
     ShardSet,
-    ShardWriter,
-    StaleOutput,
     build_manifest,
-    cannot_write,
-    check_other_parts,
     check_val_fraction,
-    fingerprint_difference,
-    other_parts,
-    output_folder,
-    part_path,
-    read_part,
     relative_inside,
-    remove_unit_files,
     rig_summary,
-    sync_files,
     write_manifest,
-    write_part,
 )
 from tritool.data.sources import BadRecord, Source, Unit
 from tritool.data.validate import frame_problems
 from tritool.errors import TritoolError, printable, require_utf8
+from tritool.store.folder import output_folder
+from tritool.store.parts import (
+    PARTS,
+    StaleOutput,
+    check_other_parts,
+    fingerprint_difference,
+    other_parts,
+    part_path,
+    read_part,
+    remove_unit_files,
+    write_part,
+)
+from tritool.store.units import check_engine, select_part, unit_runner
+from tritool.store.writer import DEFAULT_MAX_SHARD_BYTES, ShardWriter, cannot_write, sync_files
 
 
 @dataclass
@@ -84,31 +83,6 @@ class IngestOptions:
                 or self.max_image_pixels < 1:
             raise TritoolError(f"--max-image-pixels must be positive, got {self.max_image_pixels!r}")
         check_val_fraction(self.val_fraction)
-
-
-def check_engine(engine: str, cpus: float = 1.0, cpus_option: str = "--cpus-per-unit") -> None:
-    """--engine local | ray (Ray installed: tritool.ray.require_ray), refused before any output."""
-    if engine not in ("local", "ray"):
-        raise TritoolError(f"--engine must be local or ray, got {engine!r}")
-    if isinstance(cpus, bool) or not isinstance(cpus, (int, float)) or not cpus > 0:
-        raise TritoolError(f"{cpus_option} must be a positive number of CPUs, got {cpus!r}")
-    if engine == "ray":
-        from tritool.ray import require_ray
-
-        require_ray()
-
-
-@contextlib.contextmanager
-def unit_runner(opts: IngestOptions):
-    """run_units, or with --engine ray its Ray twin (tritool.ray.runner.run_units_as_tasks: the same unit
-    function, one task per unit) inside a Ray session for the command."""
-    if opts.engine == "local":
-        yield run_units
-        return
-    from tritool.ray.runner import ray_session, run_units_as_tasks
-
-    with ray_session(opts.ray_address):
-        yield functools.partial(run_units_as_tasks, num_cpus=opts.cpus_per_unit)
 
 
 def run_fingerprint(source: Source, opts: IngestOptions) -> dict:
@@ -165,26 +139,6 @@ def names_digest(source: Source, names: list[str]) -> str:
 def unit_fingerprint(source: Source, unit: Unit, opts: IngestOptions, run: dict | None = None) -> dict:
     """The fingerprint a unit's part record carries (and a rerun compares): run_fingerprint + its inputs."""
     return {**(run if run is not None else run_fingerprint(source, opts)), "inputs": inputs_digest(source, unit)}
-
-
-def parse_part(text: str) -> tuple[int, int]:
-    try:
-        k, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise TritoolError(f"--part must look like K/N (e.g. 2/8), got {text!r}") from None
-    if not (n >= 1 and 1 <= k <= n):
-        raise TritoolError(f"--part {text}: need 1 <= K <= N")
-    return k, n
-
-
-def select_part(units: list[Unit], part: tuple[int, int], what: str = "units") -> list[Unit]:
-    """Every N-th unit from the K-th on; a slice with none (K > number of units) is refused."""
-    k, n = part
-    mine = [u for i, u in enumerate(units) if i % n == k - 1]
-    if not mine:
-        raise TritoolError(f"--part {k}/{n} selects nothing: there are only {len(units)} {what} "
-                           f"(use N <= {len(units)})")
-    return mine
 
 
 def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool, max_shard_bytes: int,
@@ -266,90 +220,6 @@ def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool
 
 def _ingest_unit_worker(source: Source, args) -> Future:
     return ingest_unit_behind(source, *args)
-
-
-# What run_units' pool initializer hands each worker process once (see run_units).
-_WORKER_SHARED = None
-
-
-def _set_worker_shared(shared) -> None:
-    global _WORKER_SHARED
-    _WORKER_SHARED = shared
-
-
-def _call_with_shared(worker: Callable, args):
-    return run_unit(worker, _WORKER_SHARED, args)  # a pool process hands back a finished record
-
-
-def run_unit(worker: Callable, shared, args) -> dict:
-    """One unit to its finished part record: what a pool process of run_units, a Ray task and a Ray actor
-    (tritool.ray.runner) run on each unit, and, pipelined, what run_units runs in this process."""
-    return _resolved(worker(shared, args))
-
-
-def _resolved(record):
-    return record.result() if isinstance(record, Future) else record
-
-
-# Units that may still be finishing (last writes, fsync, part record) while the next is read. One hid the
-# last writes but not the fsync of one-frame units (40 of them: 0.13 s against 0.10 s with two, A/B).
-UNITS_BEHIND = 2
-
-
-def finished_units(units: list[Unit], finished: Callable, progress=None) -> tuple[dict[str, dict], list[Unit]]:
-    """(records of the units `finished` says are done, the units still to do); reports the skipped count."""
-    records: dict[str, dict] = {}
-    todo = []
-    for u in units:
-        rec = finished(u)
-        if rec is not None:
-            records[u.id] = rec
-        else:
-            todo.append(u)
-    if progress:
-        progress("skip", len(records), len(units))
-    return records, todo
-
-
-def run_units(units: list[Unit], finished: Callable, worker: Callable, worker_args: Callable, workers: int,
-              progress: Callable[[str, int, int], None] | None = None, shared=None,
-              start_method: str | None = None) -> dict[str, dict]:
-    """Resumable work over units, shared by ingest and token export: `finished(u)` returns the unit's
-    part record when it is already done (skipped), else `worker(shared, worker_args(u))` produces it, in
-    this process or in a pool of `workers` processes (worker must be a module-level function). A worker
-    may return a Future of the record (ingest_unit_behind): in this process, the next unit starts while
-    the previous ones finish, at most UNITS_BEHIND of them. `shared`
-    (e.g. the source, with its tables read and maps built) goes to each pool process once, through the
-    pool's initializer, and stays warm for all the units that process runs. `start_method` "spawn" is for
-    work that runs torch: a process forked after torch's OpenMP threads ran can deadlock in its first
-    parallel op (measured: export-tokens --workers 2 hung with fork)."""
-    records, todo = finished_units(units, finished, progress)
-    done = len(records)
-    if workers <= 1 or len(todo) <= 1:
-        in_flight: list[tuple[Unit, object]] = []  # the unit just read, and up to UNITS_BEHIND finishing
-        try:
-            for i, u in enumerate(todo):
-                in_flight.append((u, worker(shared, worker_args(u))))
-                while len(in_flight) > (0 if i == len(todo) - 1 else 1 + UNITS_BEHIND):
-                    v, rec = in_flight.pop(0)
-                    records[v.id] = _resolved(rec)
-                    done += 1
-                    if progress:
-                        progress(v.id, done, len(units))
-        except BaseException:
-            wait([rec for _, rec in in_flight if isinstance(rec, Future)])  # ended: part record complete, or gone
-            raise
-    else:
-        ctx = multiprocessing.get_context(start_method) if start_method else None
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_set_worker_shared,
-                                 initargs=(shared,)) as pool:
-            futs = {pool.submit(_call_with_shared, worker, worker_args(u)): u for u in todo}
-            for fut in as_completed(futs):
-                records[futs[fut].id] = fut.result()
-                done += 1
-                if progress:
-                    progress(futs[fut].id, done, len(units))
-    return records
 
 
 def ingest(

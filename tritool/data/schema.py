@@ -6,7 +6,10 @@ so pyarrow/DuckDB/polars read them without tritool.
 
 from __future__ import annotations
 
+import numpy as np
 import pyarrow as pa
+
+from tritool.data.frame import CameraImage, Frame
 
 FORMAT_NAME = "tritool-frames"
 FORMAT_VERSION = 1
@@ -68,3 +71,68 @@ def schema_as_json(schema: pa.Schema = FRAME_SCHEMA) -> dict:
         "metadata": {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()},
         "fields": [_field_json(f) for f in schema],
     }
+
+
+def _mat(a, n: int) -> list[float]:
+    a = np.asarray(a, dtype=np.float64).reshape(-1)
+    if a.size != n:
+        raise ValueError(f"expected {n} values, got {a.size}")
+    return a.tolist()
+
+
+def frame_to_row(frame: Frame) -> dict:
+    return {
+        "scene": frame.scene,
+        "frame_index": int(frame.frame_index),
+        "timestamp_ns": int(frame.timestamp_ns),
+        "T_world_ego": _mat(frame.T_world_ego, 16),
+        "cameras": [
+            {
+                "name": c.name,
+                "timestamp_ns": int(c.timestamp_ns),
+                "image": bytes(c.image_bytes),
+                "image_format": c.image_format,
+                "width": int(c.width),
+                "height": int(c.height),
+                "K": _mat(c.K, 9),
+                "distortion_model": c.distortion_model,
+                "distortion": np.asarray(c.distortion, dtype=np.float64).reshape(-1).tolist(),
+                "T_ego_cam": _mat(c.T_ego_cam, 16),
+                "T_world_ego": None if c.T_world_ego is None else _mat(c.T_world_ego, 16),
+                "depth": c.depth_bytes,
+                "depth_scale": float(c.depth_scale),
+                "extra_json": c.extra_json,
+            }
+            for c in frame.cameras
+        ],
+    }
+
+
+def row_to_frame(row: dict, source_ref: str = "") -> Frame:
+    cams = [
+        CameraImage(
+            name=c["name"],
+            timestamp_ns=c["timestamp_ns"],
+            image_bytes=c["image"],
+            image_format=c["image_format"],
+            width=c["width"],
+            height=c["height"],
+            K=np.asarray(c["K"], dtype=np.float64).reshape(3, 3),
+            T_ego_cam=np.asarray(c["T_ego_cam"], dtype=np.float64).reshape(4, 4),
+            distortion_model=c["distortion_model"],
+            distortion=np.asarray(c["distortion"], dtype=np.float64),
+            T_world_ego=None if c["T_world_ego"] is None else np.asarray(c["T_world_ego"]).reshape(4, 4),
+            depth_bytes=c["depth"],
+            depth_scale=c["depth_scale"],
+            extra_json=c["extra_json"],
+        )
+        for c in row["cameras"]
+    ]
+    return Frame(
+        scene=row["scene"],
+        frame_index=row["frame_index"],
+        timestamp_ns=row["timestamp_ns"],
+        T_world_ego=np.asarray(row["T_world_ego"], dtype=np.float64).reshape(4, 4),
+        cameras=cams,
+        source_ref=source_ref,
+    )

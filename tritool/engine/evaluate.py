@@ -32,10 +32,11 @@ import torch
 from tritool import __version__
 from tritool.data.dataset import auto_workers, frame_loader, load_view, resolve_cameras, size_key
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
-from tritool.data.shards import ShardSet, manifest_hash, sha256_file
+from tritool.data.shards import ShardSet, manifest_hash
 from tritool.errors import TritoolError
 from tritool.metrics.image import METRIC_SETTINGS, mean_std, psnr, ssim
 from tritool.metrics.report import REPORT_TITLE
+from tritool.store.writer import sha256_file
 
 METHODS = ("triplane", "mean_colour", "previous_frame", "equal_budget")
 PREV_TOLERANCE_INTERVALS = 2.5  # a previous frame at most this many median frame intervals earlier
@@ -278,10 +279,10 @@ EVAL_MARKERS = {"metrics.json": _is_eval_metrics, "index.html": _is_eval_report}
 
 
 def eval_output_folder(path: Path, option: str):
-    """The output folder rules of the other commands for --out / --report (shards.output_folder): new, empty
+    """The output folder rules of the other commands for --out / --report (store.folder.output_folder): new, empty
     or eval-recon's own (EVAL_MARKERS), checked again, created and locked for the block; removed again if
     the block fails and this call created it."""
-    from tritool.data.shards import output_folder
+    from tritool.store.folder import output_folder
 
     return output_folder(Path(path), "metrics.json", "tritool eval-recon", markers=EVAL_MARKERS, option=option)
 
@@ -290,7 +291,7 @@ def check_output_dir(path: Path, option: str) -> None:
     """Fail before any work when `path` cannot become an output folder: an existing file, a file above it,
     a folder that is not writable, or one that holds files eval-recon did not write (a user's metrics.json
     or index.html is never replaced)."""
-    from tritool.data.shards import check_output_folder
+    from tritool.store.folder import check_output_folder
 
     p = Path(path)
     if p.exists():

@@ -16,7 +16,7 @@ from rich.text import Text
 
 from tritool.atomic import atomic_path, write_bytes_atomic, write_json_atomic
 from tritool.data.images import encode_png
-from tritool.data.shards import safe_name
+from tritool.store.writer import safe_name
 from tritool.errors import printable
 
 REPORT_TITLE = "<title>tritool eval-recon</title>"  # also what says a --report folder is eval-recon's
@@ -173,7 +173,7 @@ def _src(file_name: str) -> str:
 
 def picture_stem(pic: dict) -> str:
     """File stem of a picture's PNGs: scene, frame, camera set and resolution through the ingest safe-name
-    rule (`tritool.data.shards.safe_name`), so a scene named "../../x" or "/abs/path" stays one file name
+    rule (`tritool.store.writer.safe_name`), so a scene named "../../x" or "/abs/path" stays one file name
     inside the report folder, and distinct names stay distinct."""
     return safe_name(f"{pic['scene']}_{int(pic['frame_index']):04d}_cams{pic['cam_set']}_{pic['resolution']}")
 

@@ -96,7 +96,7 @@ class Samples:
         document was encoded with (refused when its sha256 differs)."""
         from pathlib import Path
 
-        from tritool.data.shards import sha256_file
+        from tritool.store.writer import sha256_file
         from tritool.engine.checkpoint import load_model
 
         ckpt = Path(self.doc["checkpoint"])

@@ -186,7 +186,7 @@ def decode_frames(batch: pa.Table, cameras: Sequence[str], image_hw: tuple[int, 
     float32 (camera -> reference ego frame), T_world_ego (B, 4, 4) float64, frame_index (B,) int64,
     timestamp_ns (B,) int64, scene (B,) str (select the numeric columns for iter_torch_batches)."""
     from tritool.data.dataset import frame_inputs
-    from tritool.data.shards import row_to_frame
+    from tritool.data.schema import row_to_frame
 
     items = []
     for row in batch.to_pylist():

@@ -2,7 +2,7 @@
 
 Not a second code path: the driver does what a local run does (checks, fingerprints, the folder lock,
 `finished` skips done units, the manifest last) and each Ray task or actor call runs the local runner's own
-unit function, tritool.data.ingest.run_unit(worker, shared, args), which writes the unit's shards (temp
+unit function, tritool.store.units.run_unit(worker, shared, args), which writes the unit's shards (temp
 name + rename) and then its part record into the shared output folder.
 
 Ray runs a task at least once: a task whose worker dies (killed, out of memory, node lost) is run again
@@ -80,7 +80,7 @@ def _shared(ref_box: list):
 
 
 def _unit_task(worker: Callable, ref_box: list, args):
-    from tritool.data.ingest import run_unit
+    from tritool.store.units import run_unit
 
     return run_unit(worker, _shared(ref_box), args)
 
@@ -93,7 +93,7 @@ class UnitActor:
         self.loaded = load(*load_args)
 
     def run(self, worker: Callable, args):
-        from tritool.data.ingest import run_unit
+        from tritool.store.units import run_unit
 
         return run_unit(worker, self.loaded, args)
 
@@ -148,10 +148,10 @@ def run_units_as_tasks(units: list, finished: Callable, worker: Callable, worker
                        progress: Callable[[str, int, int], None] | None = None, shared=None,
                        start_method: str | None = None, *, num_cpus: float = 1,
                        max_retries: int = DEFAULT_MAX_RETRIES) -> dict[str, dict]:
-    """run_units (tritool.data.ingest) with each unfinished unit a Ray task of `num_cpus` CPUs (Ray places
+    """run_units (tritool.store.units) with each unfinished unit a Ray task of `num_cpus` CPUs (Ray places
     them; `workers` and `start_method` are the local pool's and unused). `shared` is put in Ray's object
     store once and deserialized once per worker process."""
-    from tritool.data.ingest import finished_units
+    from tritool.store.units import finished_units
 
     ray = require_ray()
     records, todo = finished_units(units, finished, progress)
@@ -178,7 +178,7 @@ def run_units_on_actors(units: list, finished: Callable, worker: Callable, worke
     checkpoint) and then one unit at a time. A killed actor is restarted (its constructor runs again) and
     its unit retried, up to `max_restarts` times. The actors are ended when the run is (idle actors keep
     their CPUs, which starves any Ray Data pipeline after them: ray-project/ray#44687)."""
-    from tritool.data.ingest import finished_units
+    from tritool.store.units import finished_units
 
     ray = require_ray()
     if num_gpus > 0:

@@ -20,10 +20,13 @@ from tritool import __version__
 from tritool.atomic import remove_stale_tmp, write_json_atomic
 from tritool.data.dataset import frame_loader, resolve_cameras
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
-from tritool.data.shards import (PARTS, ShardSet, ShardWriter, check_other_parts, manifest_hash, read_part,
-                                 sha256_file, write_part, writes_output_folder)
+from tritool.data.shards import ShardSet, manifest_hash
 from tritool.errors import TritoolError
 from tritool.model.triplane import PLANES
+from tritool.store.folder import writes_output_folder
+from tritool.store.parts import PARTS, check_other_parts, other_parts, part_path, read_part, write_part
+from tritool.store.units import check_engine, run_units, select_part
+from tritool.store.writer import ShardWriter, sha256_file
 from tritool.tokens.encode import encode_frames, token_arrays
 from tritool.tokens.patchify import TokenLayout
 from tritool.tokens.trajectory import (DEFAULT_DT_NS, INTERPOLATION, TOLERANCE_RULE, default_tolerance_ns,
@@ -59,8 +62,6 @@ class ExportOptions:
     command: str = field(default_factory=lambda: shlex.join(["tritool", *sys.argv[1:]]))
 
     def __post_init__(self):  # refused before any output, naming the CLI option
-        from tritool.data.ingest import check_engine
-
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
             raise TritoolError(f"--workers must be 1 or more scene processes, got {self.workers!r}")
         if isinstance(self.gpus_per_actor, bool) or not isinstance(self.gpus_per_actor, (int, float)) \
@@ -82,7 +83,7 @@ _NOT_IN_FINGERPRINT = ("split", "workers", "part", "device", "verify", "overwrit
 
 def export_fingerprint(opts: ExportOptions, cams: list[str], traj: TrajectorySpec, checkpoint_sha256: str,
                        source_manifest_sha256: str) -> dict:
-    """What every token part record carries and a rerun compares (shards.read_part): the token format, the
+    """What every token part record carries and a rerun compares (store.parts.read_part): the token format, the
     checkpoint and source manifest hashes, the resolved cameras and trajectory spec, and every other
     ExportOptions field (patch, halfplane, mode, dtype, trajectory options, ...) but _NOT_IN_FINGERPRINT."""
     fp = {k: v for k, v in asdict(opts).items() if k not in _NOT_IN_FINGERPRINT}
@@ -224,8 +225,6 @@ def _earlier_scenes(out_dir: Path, scenes: list[str], mine: set[str], fingerprin
     --part) and that this manifest lists beside its own: a manifest never forgets finished work. They were
     made the same way (check_other_parts, called first, refused any other fingerprint), are scenes of the
     data, and their shards are still there at their sizes; others are left out."""
-    from tritool.data.shards import other_parts, part_path
-
     found = {}
     for p, rec in other_parts(out_dir, {f"tokens-{s}" for s in mine}):
         unit = rec.get("unit")
@@ -258,7 +257,6 @@ def _actor_model(checkpoint: str, checkpoint_sha256: str, threads: int):
 @writes_output_folder("out_dir", TOKENS_MANIFEST, TOKENS_FORMAT)  # checked, locked, stale temp files removed
 def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
                   progress: Callable[[str, int, int], None] | None = None) -> dict:
-    from tritool.data.ingest import run_units, select_part
     from tritool.data.sources.base import Unit
     from tritool.engine.checkpoint import load_run
 
