@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from tritool.atomic import lock_folder, remove_stale_tmp
+from tritool.atomic import lock_folder
 from tritool.data.frame import Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION
@@ -41,9 +41,8 @@ from tritool.data.shards import (
 from tritool.data.sources import BadRecord, Source, Unit
 from tritool.data.validate import frame_problems
 from tritool.errors import TritoolError, printable, require_utf8
-from tritool.store.folder import output_folder
+from tritool.store.folder import clear_stale_tmp, output_folder
 from tritool.store.parts import (
-    PARTS,
     StaleOutput,
     check_other_parts,
     fingerprint_difference,
@@ -241,7 +240,8 @@ def ingest(
             require_utf8(name, f"name '{printable(name)}'", u.files[0] if u.files else source.path)
     mine = select_part(units, opts.part)
     run = run_fingerprint(source, opts)
-    with unit_runner(opts) as runner, output_folder(out_dir, MANIFEST, FORMAT_NAME):
+    with unit_runner(opts.engine, opts.ray_address, num_cpus=opts.cpus_per_unit) as runner, \
+            output_folder(out_dir, MANIFEST, FORMAT_NAME):
         # Finished units keep their part records if this fails (a rerun resumes); nothing else is left.
         check_other_parts(out_dir, {u.id for u in mine}, run, opts.overwrite)
         earlier = earlier_records(source, out_dir, units, {u.id for u in mine}, run, opts.overwrite)
@@ -321,8 +321,7 @@ def _finish_ingest(source: Source, out_dir: Path, opts: IngestOptions, mine: lis
                    earlier: list[dict] = ()) -> dict:
     parts = [records[u.id] for u in mine]
     # Every unit is done, so no one writes here now: a temp file left is a killed try's (a Ray task retried).
-    remove_stale_tmp(out_dir)
-    remove_stale_tmp(out_dir / PARTS)
+    clear_stale_tmp(out_dir)
     # Everything the manifest names reaches the disk before the manifest does (earlier runs synced theirs).
     sync_files([out_dir / s["file"] for p in parts for s in p["shards"]] + [part_path(out_dir, u.id) for u in mine])
     parts += list(earlier)

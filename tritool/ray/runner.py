@@ -171,11 +171,13 @@ def run_units_as_tasks(units: list, finished: Callable, worker: Callable, worker
 
 
 def run_units_on_actors(units: list, finished: Callable, worker: Callable, worker_args: Callable, actors: int,
-                        progress: Callable[[str, int, int], None] | None = None, *, load: Callable,
+                        progress: Callable[[str, int, int], None] | None = None, shared=None,
+                        start_method: str | None = None, *, load: Callable,
                         load_args: tuple = (), num_cpus: float = 1, num_gpus: float = 0,
                         max_restarts: int = DEFAULT_MAX_RETRIES) -> dict[str, dict]:
     """run_units with a pool of `actors` Ray actors, each running `load(*load_args)` once (export: the
-    checkpoint) and then one unit at a time. A killed actor is restarted (its constructor runs again) and
+    checkpoint) and then one unit at a time (what `load` returns is their `shared`: the local pool's
+    `shared` and `start_method` are unused). A killed actor is restarted (its constructor runs again) and
     its unit retried, up to `max_restarts` times. The actors are ended when the run is (idle actors keep
     their CPUs, which starves any Ray Data pipeline after them: ray-project/ray#44687)."""
     from tritool.store.units import finished_units

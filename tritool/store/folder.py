@@ -73,6 +73,15 @@ def check_output_folder(out_dir: Path, manifest_name: str, format_name: str,
                        f"choose a new or empty {option}", out_dir)
 
 
+def clear_stale_tmp(out_dir: Path) -> None:
+    """Remove the temp files tritool left in an output folder and its parts/ (a killed run's, or a Ray task's
+    killed try): only while no one writes there (the folder locked, and every unit done or none started)."""
+    from tritool.atomic import remove_stale_tmp
+
+    remove_stale_tmp(out_dir)
+    remove_stale_tmp(Path(out_dir) / PARTS)
+
+
 @contextlib.contextmanager
 def output_folder(out_dir: Path, manifest_name: str, format_name: str,
                   markers: dict[str, Callable[[Path], bool]] | None = None, option: str = "--out") -> Iterator[Path]:
@@ -80,7 +89,7 @@ def output_folder(out_dir: Path, manifest_name: str, format_name: str,
     (check_output_folder), created, locked against a second tritool process (atomic.lock_folder), cleared
     of the temp files a killed run left. If the block fails, an empty parts/ goes, and so does the folder
     if this call created it and nothing but the lock file is left in it."""
-    from tritool.atomic import LOCK_NAME, lock_folder, remove_stale_tmp
+    from tritool.atomic import LOCK_NAME, lock_folder
 
     out_dir = Path(out_dir)
     check_output_folder(out_dir, manifest_name, format_name, markers, option)
@@ -92,8 +101,7 @@ def output_folder(out_dir: Path, manifest_name: str, format_name: str,
     with lock_folder(out_dir):
         try:
             check_output_folder(out_dir, manifest_name, format_name, markers, option)  # again: no one else writes now
-            remove_stale_tmp(out_dir)
-            remove_stale_tmp(out_dir / PARTS)
+            clear_stale_tmp(out_dir)
             yield out_dir
         except BaseException:
             parts = out_dir / PARTS

@@ -1,10 +1,11 @@
-"""Units of resumable work and the one runner that does them, for ingest (scenes, log files) and export-tokens (scenes).
+"""Units of resumable work and the one runner of them, for ingest (scenes, log files) and export-tokens (scenes).
 
 A unit is the piece of work that can be redone on its own; `--part K/N` takes every N-th one (select_part),
 so N machines share one output (merge-manifests joins ingest's). run_units skips the units whose part
 record says they are done (finished_units), runs the others in this process (pipelined) or in a pool of
 processes, and reports each; with --engine ray its twins in tritool/ray/runner.py place the same units on a
-Ray cluster. Every path runs the same function on a unit, run_unit(worker, shared, args).
+Ray cluster. Every path runs the same function on a unit, run_unit(worker, shared, args) (in this process
+in two steps, so that the next unit is read while one finishes). unit_runner picks the engine for a command.
 """
 
 from __future__ import annotations
@@ -34,16 +35,20 @@ def check_engine(engine: str, cpus: float = 1.0, cpus_option: str = "--cpus-per-
 
 
 @contextlib.contextmanager
-def unit_runner(opts: IngestOptions):
-    """run_units, or with --engine ray its Ray twin (tritool.ray.runner.run_units_as_tasks: the same unit
-    function, one task per unit) inside a Ray session for the command."""
-    if opts.engine == "local":
+def unit_runner(engine: str, ray_address: str | None = None, **ray_options):
+    """The runner of a command's units, called the same way whatever the engine:
+    `runner(units, finished, worker, worker_args, workers, progress, shared=..., start_method=...)`.
+    engine "local": run_units. "ray": inside a Ray session for the command (--ray-address), its Ray twin in
+    tritool.ray.runner running the same unit function: one task per unit (run_units_as_tasks; ray_options
+    e.g. num_cpus), or, given `load` in ray_options, a pool of `workers` actors that each load once
+    (run_units_on_actors: load, load_args, num_gpus)."""
+    if engine == "local":
         yield run_units
         return
-    from tritool.ray.runner import ray_session, run_units_as_tasks
+    from tritool.ray.runner import ray_session, run_units_as_tasks, run_units_on_actors
 
-    with ray_session(opts.ray_address):
-        yield functools.partial(run_units_as_tasks, num_cpus=opts.cpus_per_unit)
+    with ray_session(ray_address):
+        yield functools.partial(run_units_on_actors if "load" in ray_options else run_units_as_tasks, **ray_options)
 
 
 def parse_part(text: str) -> tuple[int, int]:

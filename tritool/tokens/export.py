@@ -17,15 +17,15 @@ import pyarrow as pa
 import torch
 
 from tritool import __version__
-from tritool.atomic import remove_stale_tmp, write_json_atomic
+from tritool.atomic import write_json_atomic
 from tritool.data.dataset import frame_loader, resolve_cameras
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.data.shards import ShardSet, manifest_hash
 from tritool.errors import TritoolError
 from tritool.model.triplane import PLANES
-from tritool.store.folder import writes_output_folder
-from tritool.store.parts import PARTS, check_other_parts, other_parts, part_path, read_part, write_part
-from tritool.store.units import check_engine, run_units, select_part
+from tritool.store.folder import clear_stale_tmp, writes_output_folder
+from tritool.store.parts import check_other_parts, other_parts, part_path, read_part, write_part
+from tritool.store.units import check_engine, select_part, unit_runner
 from tritool.store.writer import ShardWriter, sha256_file
 from tritool.tokens.encode import encode_frames, token_arrays
 from tritool.tokens.patchify import TokenLayout
@@ -296,22 +296,16 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
         rates[s] = frame_rate_hz(stamps)
         tolerances[s] = default_tolerance_ns(stamps) if traj.tolerance_ns is None else traj.tolerance_ns
     finished = lambda u: _finished(out_dir, u.id, traj, fingerprint, opts.overwrite)  # noqa: E731
+    unit_opts, on_ray = opts, {}
     if opts.engine == "ray":  # --workers actors, each loading the checkpoint once; one scene at a time
-        from tritool.ray.runner import ray_session, run_units_on_actors
-
-        actor_opts = replace(opts, loader_workers=0 if opts.loader_workers is None else opts.loader_workers)
-        with ray_session(opts.ray_address):
-            records = run_units_on_actors(units, finished, _export_worker,
-                                          lambda u: (data, u.id, out_dir, actor_opts, traj, fingerprint),
-                                          opts.workers, progress, load=_actor_model,
-                                          load_args=(str(ckpt), ckpt_sha256, torch.get_num_threads()),
-                                          num_gpus=opts.gpus_per_actor)
-        remove_stale_tmp(out_dir)  # a killed actor's temp files (its scene was redone); no one writes here now
-        remove_stale_tmp(out_dir / PARTS)
-    else:
-        records = run_units(units, finished, _export_worker, lambda u: (data, u.id, out_dir, opts, traj, fingerprint),
-                            opts.workers, progress, shared=(model, cfg),
-                            start_method="spawn")  # model loaded once, sent once per process
+        unit_opts = replace(opts, loader_workers=0 if opts.loader_workers is None else opts.loader_workers)
+        on_ray = dict(load=_actor_model, load_args=(str(ckpt), ckpt_sha256, torch.get_num_threads()),
+                      num_gpus=opts.gpus_per_actor)
+    with unit_runner(opts.engine, opts.ray_address, **on_ray) as runner:
+        records = runner(units, finished, _export_worker, lambda u: (data, u.id, out_dir, unit_opts, traj, fingerprint),
+                         opts.workers, progress, shared=(model, cfg),
+                         start_method="spawn")  # local: model loaded once, sent once per process
+    clear_stale_tmp(out_dir)  # a killed Ray actor's temp files (its scene was redone); no one writes here now
     records.update(earlier)
     listed = [s for s in ds.scenes() if s in records]  # this export's scenes and the earlier ones, in data order
     shards = [s for scene in listed for s in records[scene]["shards"]]
