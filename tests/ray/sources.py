@@ -29,3 +29,19 @@ class KillOnceSource(FakeSource):
                 if first:
                     os.kill(os.getpid(), signal.SIGKILL)
             yield frame
+
+
+def load_counting(log: str) -> str:
+    """An actor's load(): appends this process's pid to `log` (one line per actor start)."""
+    with open(log, "a") as f:
+        f.write(f"{os.getpid()}\n")
+    return log
+
+
+def unit_killing_once(log: str, args) -> dict:
+    """A unit worker that SIGKILLs its actor the first time it sees unit `kill` (marker file `args[2]`)."""
+    unit, kill, marker = args
+    if unit == kill and not Path(marker).exists():
+        Path(marker).write_text("killed")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return {"unit": unit, "pid": os.getpid(), "loads": len(Path(log).read_text().split())}
