@@ -92,7 +92,9 @@ def test_capacity_ladder_outputs(shards, tmp_path):
     (["--patch", "8,8"], "--patch takes three integers"),
     (["--scenes", "zz"], "unknown scene"),
     (["--scenes", "c"], "none of them is a training scene"),
+    (["--resolution", "16x24,8x12"], "--resolution 8x12: SSIM's Gaussian window (sigma 1.5) needs at least 11 pixels"),
 ])
 def test_capacity_bad_options(shards, tmp_path, args, msg):
     res = runner.invoke(app, _args(shards, tmp_path / "w") + args)
     assert res.exit_code == 2 and msg in res.output, res.output
+    assert not (tmp_path / "w" / "capacity.json").exists() and not list((tmp_path / "w").glob("ae-*"))

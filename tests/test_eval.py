@@ -41,7 +41,7 @@ def test_eval_outputs_agree_and_use_held_out_only(trained, tmp_path):
     assert len(rows) == len(m["per_image"]) == 2 * (1 + 2) * 2 * 3 + 1 * (1 + 2) * 2
     assert m["previous_frames"] == {"c/0": None, "c/1": ["c", 0]}
     for r, j in zip(rows, m["per_image"]):
-        assert float(r["psnr"]) == j["psnr"] and float(r["ssim"]) == j["ssim"]
+        assert float(r["psnr"]) == float(j["psnr"]) and float(r["ssim"]) == j["ssim"]  # "inf": exact (strict JSON)
     # summary means are the means of the per-image rows, and the table prints them
     e = next(e for e in m["summary"] if e["cam_set"] == "all" and e["resolution"] == "12x20" and e["method"] == "triplane")
     sel = [j["psnr"] for j in m["per_image"] if j["cam_set"] == "all" and j["resolution"] == "12x20" and j["method"] == "triplane"]
@@ -187,3 +187,26 @@ def test_previous_frame_baseline_by_hand(tmp_path):
     assert e["images"] == 2 and e["psnr_mean"] == pytest.approx(20 * math.log10(255 / 40), abs=0.05)
     tri = [r["psnr"] for r in m["per_image"] if r["method"] == "triplane"]
     assert e["triplane_same_images"]["psnr_mean"] == pytest.approx(float(np.mean(tri)), abs=1e-12)
+
+
+def test_exact_reconstruction_is_strict_json(trained, tmp_path):
+    # At 11x15 the tiny triplane's 1,024 floats exceed the 2 cameras' 2 x 3 x 11 x 15 = 990: the equal-budget
+    # baseline keeps every pixel, so its PSNR is inf, which metrics.json writes as the string "inf" (json's bare
+    # Infinity is not JSON; strict parsers reject it)
+    shards, run = trained
+    res = runner.invoke(app, ["eval-recon", str(run), "--data", str(shards), "--resolution", "11x15",
+                              "--out", str(tmp_path / "e")])
+    assert res.exit_code == 0, res.output
+
+    def no_constants(name):
+        raise AssertionError(f"{name} in metrics.json")
+
+    m = json.loads((tmp_path / "e" / "metrics.json").read_text(), parse_constant=no_constants)
+    exact = [r for r in m["per_image"] if r["method"] == "equal_budget"]
+    assert len(exact) == 4 and all(r["psnr"] == "inf" and r["ssim"] == 1.0 for r in exact)
+    eb = next(e for e in m["summary"] if e["method"] == "equal_budget")
+    assert eb["psnr_mean"] == "inf" and set(eb["per_camera"]) == {"CAM_FRONT", "CAM_BACK"}
+    assert all(v["psnr_mean"] == "inf" for v in eb["per_camera"].values())
+    assert all(isinstance(r["psnr"], float) for r in m["per_image"] if r["method"] == "triplane")
+    rows = list(csv.DictReader((tmp_path / "e" / "per_image.csv").open()))
+    assert [float(r["psnr"]) for r in rows if r["method"] == "equal_budget"] == [math.inf] * 4

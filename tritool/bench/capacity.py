@@ -245,14 +245,15 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
     from tritool.data.shards import ShardSet, manifest_hash
     from tritool.engine.checkpoint import load_run
     from tritool.engine.config import fit_config_to_dict, get_fit_preset, override_fit
-    from tritool.engine.evaluate import (PREVIOUS_FRAME_RULE, PreviousViews, equal_budget_baseline, previous_frame_refs,
-                                         train_mean_colours)
+    from tritool.engine.evaluate import (PREVIOUS_FRAME_RULE, PreviousViews, check_score_sizes, equal_budget_baseline,
+                                         previous_frame_refs, train_mean_colours)
     from tritool.model.render.footprint import footprint_statistics
 
     stages = tuple(cfg.stages)
     bad = sorted(set(stages) - set(STAGES))
     if bad or not stages:
         raise TritoolError(f"--stages: unknown stage(s) {bad}; choose from {', '.join(STAGES)}")
+    check_score_sizes(cfg.resolutions or [], "--resolution")  # before any training, as eval-recon checks
     load0 = os.getloadavg()
     t_start = time.perf_counter()
     fit_cfg = override_fit(get_fit_preset(cfg.preset), list(cfg.overrides))
@@ -271,6 +272,7 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
             raise TritoolError(f"--run trained on {run.train_scenes}, none of which is in --data", cfg.data)
     mc = fit_cfg.model
     train_hw = tuple(mc.image_hw)
+    check_score_sizes([train_hw], "the training size (model.image_hw)")
     hws = [tuple(h) for h in (cfg.resolutions or default_resolutions(train_hw))]
     if hws[0] != train_hw:
         hws = [train_hw] + [h for h in hws if h != train_hw]
@@ -505,23 +507,10 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def strict_json(obj):
-    """obj with every non-finite float as the string "inf", "-inf" or "nan" (float() reads them back): strict JSON
-    parsers reject json's bare Infinity / NaN, and an exact reconstruction (a flat image, an unmoved rig's
-    previous frame) has an infinite PSNR."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
-    if isinstance(obj, dict):
-        return {k: strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [strict_json(v) for v in obj]
-    return obj
-
-
 def write_outputs(result: dict, pictures: dict, work: Path) -> dict:
     from tritool.atomic import write_bytes_atomic, write_json_atomic
     from tritool.data.images import encode_png
-    from tritool.metrics.report import frame_grid
+    from tritool.metrics.report import frame_grid, strict_json
 
     work = Path(work)
     paths = {"json": work / "capacity.json", "table": work / "capacity.md"}

@@ -49,6 +49,14 @@ SPLITS = ("heldout", "train")  # "val" is read as "heldout"
 SSIM_MIN_SIDE = 11  # skimage's window for gaussian_weights=True, sigma=1.5: 2 * int(3.5 * 1.5 + 0.5) + 1
 
 
+def check_score_sizes(sizes, option: str = "resolution") -> None:
+    """Every (H, W) a score is taken at is large enough for SSIM's window; else a one-line TritoolError."""
+    for H, W in sizes:
+        if min(H, W) < SSIM_MIN_SIDE:
+            raise TritoolError(f"{option} {H}x{W}: SSIM's Gaussian window (sigma 1.5) needs at least "
+                               f"{SSIM_MIN_SIDE} pixels per side")
+
+
 @dataclass
 class EvalRequest:
     cam_sets: list[str]  # each: a count, "all", or comma-separated names
@@ -351,10 +359,7 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
             raise TritoolError(f"{e.message} (checkpoint {ckpt_path.name} was trained on {trained_on})", data) from None
         cam_sets.append((str(spec), cams))
     resolutions = req.resolutions or [tuple(cfg.model.image_hw)]
-    for H, W in resolutions:
-        if min(H, W) < SSIM_MIN_SIDE:
-            raise TritoolError(f"resolution {H}x{W}: SSIM's Gaussian window (sigma 1.5) needs at least "
-                               f"{SSIM_MIN_SIDE} pixels per side")
+    check_score_sizes(resolutions)
     split, scenes = select_scenes(run, ds, req.split, req.scenes)
     refs = ds.refs(scenes=scenes)
     if not refs:
@@ -461,7 +466,8 @@ def evaluate(run_dir: Path, data: Path, req: EvalRequest, device: str = "cpu",
         "heldout_scenes": run.heldout_scenes,
         "mean_colour_scenes": mean_scenes,
         "metric_settings": METRIC_SETTINGS,
-        "psnr_inf_policy": "identical images give PSNR = inf (JSON: Infinity); a mean over any inf is inf",
+        "psnr_inf_policy": 'identical images give PSNR = inf, written as the string "inf" (strict JSON: every '
+                           'non-finite number is "inf", "-inf" or "nan"); a mean over any inf is inf',
         "masks": str(req.masks_dir) if req.masks_dir else None,
         "baselines": {
             "mean_colour": "every pixel = that camera's mean colour over mean_colour_scenes (the run's training "

@@ -76,9 +76,23 @@ def per_camera_table(summary: list[dict]) -> Table:
     return t
 
 
+def strict_json(obj):
+    """obj with every non-finite float as the string "inf", "-inf" or "nan" (float() reads them back): strict JSON
+    parsers reject json's bare Infinity / NaN, and an exact reconstruction (a flat image, an unmoved rig's
+    previous frame, an equal budget that keeps every pixel) has an infinite PSNR. One rule for eval-recon's
+    metrics.json and the capacity ladder's capacity.json."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    return obj
+
+
 def write_outputs(result: dict, out_dir: Path) -> tuple[Path, Path]:
     out_dir = Path(out_dir)
-    write_json_atomic(out_dir / "metrics.json", result)
+    write_json_atomic(out_dir / "metrics.json", strict_json(result))  # an exact reconstruction's PSNR is inf
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
