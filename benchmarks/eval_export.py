@@ -89,7 +89,9 @@ def main(argv=None) -> dict:
                         "ratio_to_decode": decode_s / export_s}
     print(json.dumps(result, indent=2))
     if a.out:
-        a.out.write_text(json.dumps(result, indent=2))
+        from tritool.atomic import write_json_atomic
+
+        write_json_atomic(a.out, result)
     return result
 
 

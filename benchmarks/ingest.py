@@ -277,7 +277,9 @@ def main(argv=None) -> dict:
                   f"({f['slots']} units at once, {f['waves']} wave(s)): {f['hours']:.2f} h, "
                   f"{f['aggregate_write_mb_s'] / 1e3:.1f} GB/s written")
             if a.out:
-                a.out.write_text(json.dumps(report, indent=2))
+                from tritool.atomic import write_json_atomic
+
+                write_json_atomic(a.out, report)
             return report
         for fmt, src in (("nuscenes", nus), ("mcap", mc)):
             mb = sum(p.stat().st_size for p in _files(src)) / 1e6
@@ -303,7 +305,9 @@ def main(argv=None) -> dict:
               f"cp {r['cp_mb_s']:.1f} MB/s  ratio {r['ratio_to_cp']:.2f}  rerun when done {r['rerun_done_s']:.3f} s "
               f"(re-hashing the shards: {r['rehash_all_s']:.3f} s)")
     if a.out:
-        a.out.write_text(json.dumps(report, indent=2))
+        from tritool.atomic import write_json_atomic
+
+        write_json_atomic(a.out, report)
     return report
 
 

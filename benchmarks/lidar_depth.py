@@ -99,7 +99,9 @@ def main(argv=None) -> dict:
     result = {"per_camera": rows, "median_per_dataset": summary}
     print(json.dumps(summary))
     if args.out:
-        args.out.write_text(json.dumps(result, indent=2) + "\n")
+        from tritool.atomic import write_json_atomic
+
+        write_json_atomic(args.out, result)
     return result
 
 

@@ -143,7 +143,9 @@ def main(argv=None):
     r["ingest_over_raw_iterate"] = r["ingest_s"] / r["raw_iterate_s"]
     print(json.dumps(r, indent=2))
     if args.out:
-        args.out.write_text(json.dumps(r, indent=2) + "\n")
+        from tritool.atomic import write_json_atomic
+
+        write_json_atomic(args.out, r)
 
 
 if __name__ == "__main__":

@@ -147,7 +147,9 @@ def main(argv=None) -> dict:
     }
     scratch.cleanup()
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(res, indent=2))
+    from tritool.atomic import write_json_atomic
+
+    write_json_atomic(a.out, res)
     print(json.dumps({k: res[k] for k in ("decode_s", "ingest_s", "ratio_best", "ratio_median",
                                           "bit_rate_per_camera_mbit_s", "loadavg_before")}, indent=1))
     return res

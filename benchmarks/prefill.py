@@ -30,7 +30,9 @@ def main(argv=None) -> dict:
         print(f"cams {r['cams']} frames {r['frames']} patch {r['patch']}: tokens {r['tokens']['triplane']} vs "
               f"{r['tokens']['baseline']}, total ratio {r['total_ratio']:.2f}, prefill ratio {r['prefill_ratio']:.2f}")
     if a.out:
-        a.out.write_text(json.dumps(res, indent=2))
+        from tritool.atomic import write_json_atomic
+
+        write_json_atomic(a.out, res)
         bar_chart(res, a.out.with_suffix(".png"))
     return res
 

@@ -196,7 +196,9 @@ def main(argv=None) -> int:
 
     report["machine"]["torch"] = torch.__version__
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    from tritool.atomic import write_json_atomic
+
+    write_json_atomic(args.out, report)
     return 1 if failures else 0
 
 

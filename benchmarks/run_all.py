@@ -80,7 +80,9 @@ def main(argv=None) -> dict:
             report["benchmarks"][name] = entry
             print(f"{name}: {'ok' if p.returncode == 0 else 'FAILED'} ({entry['seconds']:.0f} s)", flush=True)
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(report, indent=2))
+    from tritool.atomic import write_json_atomic
+
+    write_json_atomic(a.out, report)
     return report
 
 

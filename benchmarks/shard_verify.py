@@ -87,7 +87,9 @@ def main(argv=None) -> dict:
           f"{100 * res['verify_train_over_demo_fit']:.4f}%, eval {DEMO_EVAL_S:.0f} s: "
           f"{100 * res['verify_all_over_demo_eval']:.3f}%")
     if a.out:
-        a.out.write_text(json.dumps(res, indent=2))
+        from tritool.atomic import write_json_atomic
+
+        write_json_atomic(a.out, res)
     return res
 
 

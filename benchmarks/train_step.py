@@ -358,7 +358,9 @@ def main(argv=None) -> int:
                      load_avg_at_end=os.getloadavg()),
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    from tritool.atomic import write_json_atomic
+
+    write_json_atomic(args.out, report)
     return 1 if failures else 0
 
 
