@@ -16,7 +16,7 @@ from tritool.model.encoders import (
 from tritool.model.presets import EncoderConfig
 
 
-@pytest.mark.parametrize("stride, hw", [(4, (16, 24)), (8, (8, 12))])
+@pytest.mark.parametrize("stride, hw", [(1, (64, 96)), (2, (32, 48)), (4, (16, 24)), (8, (8, 12))])
 def test_small_cnn_shapes(stride, hw):
     enc = SmallCNN(out_channels=16, stride=stride, width=8)
     out = enc(torch.rand(3, 3, 64, 96))
@@ -26,6 +26,45 @@ def test_small_cnn_shapes(stride, hw):
 def test_small_cnn_rejects_other_strides():
     with pytest.raises(ValueError):
         SmallCNN(stride=16)
+    with pytest.raises(ValueError):
+        SmallCNN(stride=3)
+
+
+def _proj_input(enc, images):
+    seen = {}
+    enc.proj.register_forward_hook(lambda m, inp, out: seen.setdefault("x", inp[0]))
+    enc(images)
+    return seen["x"]
+
+
+@pytest.mark.parametrize("stride", [2, 4])
+def test_small_cnn_unshuffle_skip_carries_every_pixel(stride):
+    """rgb_skip="unshuffle": the projection sees the normalised image's stride x stride blocks, channel
+    c * stride^2 + dy * stride + dx of cell (i, j) = pixel (stride * i + dy, stride * j + dx) of colour c."""
+    enc = SmallCNN(out_channels=8, stride=stride, width=8, rgb_skip="unshuffle")
+    img = torch.rand(2, 3, 8, 16)
+    x = _proj_input(enc, img)
+    body = enc.body(enc.normalize(img)).shape[1]
+    assert x.shape == (2, body + 3 * stride * stride, 8 // stride, 16 // stride)
+    skip = x[:, body:]
+    norm = enc.normalize(img)
+    for c, dy, dx, i, j in [(0, 0, 0, 0, 0), (1, stride - 1, 1, 1, 2), (2, 1, stride - 1, 0, 3)]:
+        ch = c * stride * stride + dy * stride + dx
+        assert skip[1, ch, i, j] == norm[1, c, stride * i + dy, stride * j + dx]
+
+
+def test_small_cnn_pool_skip_is_the_block_mean_and_bool_means_pool():
+    img = torch.rand(1, 3, 8, 8)
+    for flag in (True, "pool"):
+        enc = SmallCNN(out_channels=4, stride=4, width=8, rgb_skip=flag)
+        x = _proj_input(enc, img)
+        assert enc.rgb_skip == "pool" and x.shape[1] == enc.body(img).shape[1] + 3
+        torch.testing.assert_close(x[0, -3:, 1, 0], enc.normalize(img)[0, :, 4:8, 0:4].mean((-1, -2)))
+    assert SmallCNN(out_channels=4, width=8, rgb_skip=False).proj.in_channels == 16  # stages of 8, 16
+    with pytest.raises(ValueError, match="rgb_skip"):
+        SmallCNN(rgb_skip="pixels")
+    with pytest.raises(ValueError, match="divisible"):
+        SmallCNN(out_channels=4, stride=4, width=8, rgb_skip="unshuffle")(torch.rand(1, 3, 10, 12))
 
 
 def test_imagenet_normalisation_inside_encoder():

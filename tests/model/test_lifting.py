@@ -383,3 +383,31 @@ def test_checkpointed_chunks_give_the_same_values_and_gradients():
         torch.testing.assert_close(a, b)
     torch.testing.assert_close(grads[0][1], grads[1][1])
     torch.testing.assert_close(grads[0][2], grads[1][2])
+
+
+def test_learned_queries_start_at_zero_and_each_row_moves_only_its_own_plane_cell():
+    """lifting.learned_queries: a zero embedding per query, so a fresh model equals one without it; a pillar
+    query writes only its own plane cell (queries never attend to each other), so changing the row of the
+    P_xz query (ix, iz) = (2, 1) changes that cell of P_xz and nothing else of the triplane."""
+    feats = torch.randn(1, 3, 5, 8, 12, generator=torch.Generator().manual_seed(5))
+    K, T = _rig(3)
+    plain = _lifting(seed=3)
+    learned = _lifting(seed=3, learned_queries=True)
+    assert learned.query_embed.shape == (learned.num_queries, 16) and not learned.query_embed.any()
+    missing = learned.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing == ["query_embed"]
+    before = learned(feats, K, T, (H, W))
+    for a, b in zip(plain(feats, K, T, (H, W)), before):
+        assert torch.equal(a, b)
+    Sx, Sy, Sz = GRID.shape
+    row = Sx * Sy + 2 * Sz + 1  # P_xy queries first, then P_xz in (ix, iz) order
+    with torch.no_grad():
+        learned.query_embed[row] = torch.randn(16, generator=torch.Generator().manual_seed(6))
+    after = learned(feats, K, T, (H, W))
+    assert torch.equal(after.xy, before.xy) and torch.equal(after.yz, before.yz)
+    changed = (after.xz != before.xz).any(1)[0]  # (Sx, Sz)
+    assert changed.nonzero().tolist() == [[2, 1]]
+    # a random weighting: a plain sum of LayerNorm outputs has no gradient
+    (after.xz * torch.randn(after.xz.shape, generator=torch.Generator().manual_seed(7))).sum().backward()
+    grad_rows = learned.query_embed.grad.abs().sum(1).nonzero().flatten()
+    assert set(grad_rows.tolist()) == set(range(Sx * Sy, Sx * Sy + Sx * Sz))  # every P_xz query, nothing else

@@ -6,7 +6,7 @@ spans the whole image, so a pixel (u, v) reads the feature at normalised grid_sa
 normalisation happens inside the encoder so callers never pre-normalise.
 
 Backends:
-- `SmallCNN`: from scratch, stride 4 or 8, GroupNorm (batch-size independent: B*N can be 4 images).
+- `SmallCNN`: from scratch, stride 1, 2, 4 or 8, GroupNorm (batch-size independent: B*N can be 4 images).
 - `ResNetEncoder`: torchvision resnet18/resnet50 truncated after layer1..layer4, 1x1 projection to D_f.
 - `DinoV2Encoder`: timm ViT-S/14 (the DINOv2-small architecture), patch tokens reshaped to a map.
 
@@ -130,22 +130,35 @@ def _load_into(module: nn.Module, sd: dict, where: str, optional_prefixes: tuple
 
 
 class SmallCNN(ImageEncoder):
-    """From-scratch CNN for CPU training: `stride` 4 or 8 (one stride-2 conv per factor 2)."""
+    """From-scratch CNN for CPU training: `stride` 1, 2, 4 or 8 (one stride-2 conv per factor 2; stride 1 is
+    one full-resolution stage).
 
-    def __init__(self, out_channels: int = 32, stride: int = 4, width: int = 32, rgb_skip: bool = False):
+    rgb_skip "pool" concatenates the stride-pooled image to the features (a direct colour path from pixels
+    to the triplane; a from-scratch CNN learns it only slowly); "unshuffle" concatenates the image's
+    stride x stride pixel blocks as 3 * stride^2 channels (space to depth): every pixel reaches the lifting
+    unchanged, where a pooled skip keeps only each block's mean. "none" (or False) adds no skip.
+    """
+
+    STRIDES = {1: 0, 2: 1, 4: 2, 8: 3}  # stride -> stride-2 stages
+    SKIPS = ("none", "pool", "unshuffle")
+
+    def __init__(self, out_channels: int = 32, stride: int = 4, width: int = 32, rgb_skip: bool | str = False):
         super().__init__()
-        self.rgb_skip = rgb_skip
-        if stride not in (4, 8):
-            raise ValueError(f"SmallCNN stride must be 4 or 8, got {stride}")
+        if stride not in self.STRIDES:
+            raise ValueError(f"SmallCNN stride must be one of {sorted(self.STRIDES)}, got {stride}")
+        skip = ("pool" if rgb_skip else "none") if isinstance(rgb_skip, bool) else rgb_skip
+        if skip not in self.SKIPS:
+            raise ValueError(f"SmallCNN rgb_skip must be true, false or one of {self.SKIPS}, got {rgb_skip!r}")
+        self.rgb_skip = skip
         self.out_channels = out_channels
         self.stride = stride
-        n_down = {4: 2, 8: 3}[stride]
+        n_down = self.STRIDES[stride]
         layers: list[nn.Module] = []
         c_in = 3
-        for i in range(n_down):
+        for i in range(max(n_down, 1)):
             c_out = min(width * 2**i, 4 * width)
             layers += [
-                nn.Conv2d(c_in, c_out, 3, stride=2, padding=1),
+                nn.Conv2d(c_in, c_out, 3, stride=2 if n_down else 1, padding=1),
                 nn.GroupNorm(_groups(c_out), c_out),
                 nn.GELU(),
                 nn.Conv2d(c_out, c_out, 3, padding=1),
@@ -154,15 +167,19 @@ class SmallCNN(ImageEncoder):
             ]
             c_in = c_out
         self.body = nn.Sequential(*layers)
-        # rgb_skip: the stride-pooled image joins the features before the projection, a direct colour
-        # path from pixels to the triplane (a from-scratch CNN learns it only slowly).
-        self.proj = nn.Conv2d(c_in + (3 if rgb_skip else 0), out_channels, 1)
+        skip_channels = {"none": 0, "pool": 3, "unshuffle": 3 * stride * stride}[skip]
+        self.proj = nn.Conv2d(c_in + skip_channels, out_channels, 1)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = self.normalize(images)
         f = self.body(x)
-        if self.rgb_skip:
+        if self.rgb_skip == "pool":
             f = torch.cat([f, F.adaptive_avg_pool2d(x, f.shape[-2:])], dim=1)
+        elif self.rgb_skip == "unshuffle":
+            if x.shape[-2] % self.stride or x.shape[-1] % self.stride:
+                raise ValueError(f"rgb_skip 'unshuffle' needs H and W divisible by the stride {self.stride}, "
+                                 f"got {tuple(x.shape[-2:])}")
+            f = torch.cat([f, F.pixel_unshuffle(x, self.stride)], dim=1)
         return self.proj(f)
 
 

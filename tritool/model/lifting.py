@@ -345,7 +345,8 @@ class TriplaneLifting(nn.Module):
     """Image features of N cameras -> Triplane (B, feat_dim, ...) for a fixed grid.
 
     cfg: a LiftingConfig (tritool.model.presets): variant, dim, heads, pillar_points, pillar_offsets,
-    grid_offsets, sets, ffn_dim, pe_freqs, offset_scale, query_chunk, out_bias, out_gain, checkpoint.
+    grid_offsets, sets, ffn_dim, pe_freqs, offset_scale, learned_queries, query_chunk, out_bias, out_gain,
+    checkpoint.
     """
 
     def __init__(self, cfg, grid: GridSpec, in_channels: int, feat_dim: int):
@@ -368,6 +369,9 @@ class TriplaneLifting(nn.Module):
         # A plane-type embedding tells P_xy, P_xz and P_yz queries apart (pillar only); it is per
         # plane, not per camera, so camera count stays free.
         self.plane_embed = nn.Parameter(torch.randn(3, dim) * 0.02) if cfg.variant == "pillar" else None
+        # Learned per-query content (TPVFormer's learnable queries): the sinusoidal position alone gives
+        # every cell the same smooth function of its location to start from. Zero at the start.
+        self.query_embed = nn.Parameter(torch.zeros(self.num_queries, dim)) if cfg.learned_queries else None
         self.sets = nn.ModuleList(
             LiftingSet(in_channels, dim, cfg.heads, anchors, offsets, cfg.ffn_dim, cfg.offset_scale)
             for _ in range(cfg.sets)
@@ -396,7 +400,12 @@ class TriplaneLifting(nn.Module):
         if self.plane_embed is not None:
             pos = pos + self.plane_embed[self.plane[s:e]]
         pos = pos[None].expand(B, -1, -1)
-        q = pos if q0 is None else q0[:, s:e].to(pos.dtype)
+        if q0 is not None:
+            q = q0[:, s:e].to(pos.dtype)
+        elif self.query_embed is not None:
+            q = pos + self.query_embed[s:e].to(pos.dtype)
+        else:
+            q = pos
         for layer, v in zip(self.sets[sets], values):
             q = layer(q, pos, v, geo)
         return q

@@ -52,9 +52,11 @@ class EncoderConfig:
 
     backbone: str = "small_cnn"  # small_cnn | resnet18 | resnet50 | dinov2_small
     out_channels: int = 32  # D_f of the feature maps (1x1 projection for pretrained backbones)
-    stride: int = 4  # small_cnn only: 4 or 8
+    stride: int = 4  # small_cnn only: 1, 2, 4 or 8
     width: int = 32  # small_cnn only: channels of the first stage
-    rgb_skip: bool = False  # small_cnn only: concatenate the pooled image to the features (colour path)
+    # small_cnn only: the image joins the features (colour path): true / "pool" its stride-pooled mean,
+    # "unshuffle" every pixel (3 * stride^2 channels), false / "none" no skip
+    rgb_skip: bool | str = False
     resnet_stage: int = 3  # resnet only: truncate after layer1..layer4 (stride 4/8/16/32)
     weights: str | None = None  # None: from scratch; a local file; "cache": the torch hub cache
     allow_download: bool = False
@@ -75,6 +77,9 @@ class LiftingConfig:
     ffn_dim: int = 64
     pe_freqs: int = 6  # sinusoidal frequencies per axis (pi * 2^k); 2^pe_freqs >= cells per axis
     offset_scale: float = 0.05  # sampling offsets unit, in normalised image coordinates
+    # a learned embedding per query (TPVFormer's learnable TPV queries), added to the positional query;
+    # starts at zero, so a fresh model computes what it does without one
+    learned_queries: bool = False
     query_chunk: int = 4096  # queries processed together (bounds memory)
     out_bias: float = 1.0  # output LayerNorm bias: planes start ~1 so their product is not ~0
     out_gain: float = 0.5
