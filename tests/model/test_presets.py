@@ -1,5 +1,6 @@
 """Presets, exact JSON round trip, "a.b=value" overrides, parameter counts per part, and the assembly."""
 
+import dataclasses
 import json
 
 import pytest
@@ -42,7 +43,8 @@ def test_cpu_small_preset():
 
 
 def test_cpu_real_preset():
-    """cpu-small's encoder, lifting and box with twice the cells per axis, D_f 16 and importance sampling."""
+    """cpu-small's encoder, lifting and box with twice the cells per axis, D_f 16, importance sampling and
+    learned lifting queries."""
     from tritool.engine.config import get_fit_preset
 
     real, small = get_preset("cpu-real"), get_preset("cpu-small")
@@ -54,7 +56,9 @@ def test_cpu_real_preset():
     # 16 x (64*64 + 64*32 + 64*32) floats per frame, twice cpu-small's 32 x (32*32 + 2 * 32*16) = 65,536.
     assert real.feat_dim * (64 * 64 + 2 * 64 * 32) == 131_072
     assert real.render.n_samples == 16 and real.render.n_importance == 16 and small.render.n_importance == 0
-    assert real.encoder == small.encoder and real.lifting == small.lifting and real.image_hw == small.image_hw
+    assert real.encoder == small.encoder and real.image_hw == small.image_hw
+    assert real.lifting.learned_queries and not small.lifting.learned_queries
+    assert dataclasses.replace(real.lifting, learned_queries=False) == small.lifting
     fit = get_fit_preset("cpu-real")
     assert fit.preset == "cpu-real" and fit.model == real and fit.train.lpips_patches == 0
 
@@ -123,9 +127,11 @@ def test_bad_overrides_raise(bad):
 # paper grid: 8 heads x 1 x 4 (hzp 32): per set 37,056 + (192*64+64 = 12,352) + (192*32+32 = 6,176)
 #   + 111,168 + 768 + 295,872 = 463,392, x2 = 926,784 -> 45,312 + 926,784 + 1,152 = 973,248.
 # cpu-real: cpu-small's lifting with D_f 16 < d 32: + output projection 32*16+16 = 528; output LNs 3 x 2 x 16
-#   = 96 instead of 192: pillar 25,952 - 96 + 528 = 26,384; grid 22,688 - 96 + 528 = 23,120.
+#   = 96 instead of 192: pillar 25,952 - 96 + 528 = 26,384; grid 22,688 - 96 + 528 = 23,120; plus its learned
+#   queries, d 32 per query: pillar 64*64 + 2 * 64*32 = 8,192 queries -> 26,384 + 262,144 = 288,528; the tiny
+#   8x8x4 grid 256 queries -> 23,120 + 8,192 = 31,312.
 LIFTING_COUNTS = {("cpu-small", "pillar"): 25_952, ("cpu-small", "grid"): 22_688,
-                  ("cpu-real", "pillar"): 26_384, ("cpu-real", "grid"): 23_120,
+                  ("cpu-real", "pillar"): 288_528, ("cpu-real", "grid"): 31_312,
                   ("paper", "pillar"): 1_010_880, ("paper", "grid"): 973_248}
 
 

@@ -4,7 +4,8 @@ Presets:
 - `cpu-small`: trains on 2 CPU cores: 32 x 32 x 16 grid over a street-sized box (+-60 m, inner +-24 m),
   D_f = 32, 64 x 96 images, SmallCNN (stride 4), pillar lifting.
 - `cpu-real`: cpu-small's encoder and lifting with a finer triplane for real camera images: 64 x 64 x 32
-  cells, D_f = 16 (131,072 floats, tokens 4x cpu-small's), 16 uniform + 16 importance samples per ray.
+  cells, D_f = 16 (131,072 floats, tokens 4x cpu-small's), 16 uniform + 16 importance samples per ray, and
+  a learned embedding per lifting query (`lifting.learned_queries`).
 - `paper`: the paper's model (§4): 96 x 96 x 48 grid (GridSpec.paper()), D_f = 192, DINOv2-small,
   2 sets = 4 attention layers, 320 x 512 images. Pillar lifting by default (the dense 442k-query grid
   is `lifting.variant=grid`).
@@ -126,12 +127,18 @@ def _cpu_real() -> ModelConfig:
     cpu-small's 32x32x16 x D_f 32 holds 27.39 dB; the same 65,536 floats as D_f 64 on the same cells do not
     help (26.97 dB at 131,072 floats); 64x64x32 cells x D_f 16 (131,072 floats) 29.65 dB; + 16 importance
     samples 31.30 dB (lr 0.02) / 32.92 dB (lr 0.05); 96x96x32 x D_f 8 at about the same floats 31.74 dB;
-    a 32-wide decoder 32.71 dB. Fine cells and samples placed where the opacity is, not more channels."""
+    a 32-wide decoder 32.71 dB. Fine cells and samples placed where the opacity is, not more channels.
+
+    And learned queries, which the autoencoder sweep (stage b, 300 fit steps on that frame) chose: 21.27 ->
+    26.28 dB at 64x96, where encoder stride 2 / 1, a space-to-depth RGB skip, 8 pillar points and a 64-wide
+    lifting each moved it by -0.4..+0.5 dB. On a held-out frame of a static rig (real-3cam-split) +4.0 dB; on
+    the moving synthetic sample's held-out scene -0.1 dB PSNR, +0.012 SSIM (README "Capacity ladder")."""
     cfg = _cpu_small()
     return dataclasses.replace(
         cfg, name="cpu-real",
         grid=dataclasses.replace(cfg.grid, sx=64, sy=64, sz=32),
         feat_dim=16,
+        lifting=dataclasses.replace(cfg.lifting, learned_queries=True),
         render=dataclasses.replace(cfg.render, n_importance=16),
     )
 
