@@ -30,7 +30,12 @@ def test_footprint_statistics_on_a_hand_made_depth_map():
     K, T = _camera()
     stats = footprint_statistics(_depth(), K, T, grid, n_samples=16)
     assert stats["shares"] == {"inner": 10 / 25, "outer": 5 / 25, "beyond": 10 / 25}
-    assert stats["no_surface"] == 5 / 25
+    assert stats["no_surface"] == 5 / 25 and stats["labelled"] == 20 / 25 and stats["pixels"] == 25
+    # a sparse (LiDAR) label: row 0 has no point, which says nothing about sky; shares are of the 20 labelled
+    sparse = footprint_statistics(_depth(), K, T, grid, n_samples=16, labelled_only=True)
+    assert sparse["shares"] == {"inner": 10 / 20, "outer": 5 / 20, "beyond": 5 / 20}
+    assert sparse["pixels"] == 20 and sparse["labelled"] == 20 / 25 and sparse["no_surface"] == 0.0
+    assert sparse["bins"][3]["share"] == 10 / 20 and sparse["bins"][3]["pixels_per_cell"] == stats["bins"][3]["pixels_per_cell"]
     px = pixel_footprints(_depth(), K, T, grid, n_samples=16)
     # the centre pixel sees (10, 0, 1.5): footprint 10 m / 10 px = 1 m; cell (2 * 2 * 1)^(1/3) m
     assert px["footprint_m"][2, 2] == pytest.approx(1.0)

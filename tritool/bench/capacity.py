@@ -355,8 +355,12 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
     # ---- where the content lies (training frames, training size)
     foot = {}
     labels = any(bool((it["depth"] > 0).any()) for it in train_items)
-    source = "depth labels" if labels else (f"rendered depth of stage ({rendered_depth[0]}), surface where opacity "
-                                            ">= 0.5" if rendered_depth else None)
+    # LiDAR labels (the only depth a source describes in its manifest record) are sparse: a pixel without a
+    # point is unknown, not sky, so their shares are of the labelled pixels.
+    sparse = labels and bool(ds.manifest.get("source", {}).get("depth"))
+    source = (("LiDAR depth labels, shares of the labelled pixels (no LiDAR return from the sky)" if sparse
+               else "depth labels") if labels else
+              (f"rendered depth of stage ({rendered_depth[0]}), surface where opacity >= 0.5" if rendered_depth else None))
     if source:
         for k, c in enumerate(cameras):
             per = []
@@ -368,7 +372,7 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
                     ok = (rendered_depth[1][2][fi, k].numpy() >= 0.5) if len(rendered_depth[1]) > 2 else depth > 0
                     d = np.where(ok, depth, 0.0)
                 per.append(footprint_statistics(d, it["K"][k].numpy(), it["T_ego_cam"][k].numpy(), grid,
-                                                mc.render.n_samples, mc.render.near))
+                                                mc.render.n_samples, mc.render.near, labelled_only=sparse))
             foot[c] = _mean_stats(per)
     result["footprint"] = {"source": source, "cameras": foot}
 
@@ -405,6 +409,7 @@ def _mean_stats(per: list[dict]) -> dict:
     if len(per) == 1:
         return per[0]
     out = {"pixels": sum(p["pixels"] for p in per), "no_surface": float(np.mean([p["no_surface"] for p in per])),
+           "labelled": float(np.mean([p["labelled"] for p in per])), "labelled_only": per[0]["labelled_only"],
            "shares": {k: float(np.mean([p["shares"][k] for p in per])) for k in per[0]["shares"]}, "bins": []}
     for i, b in enumerate(per[0]["bins"]):
         e = {"lo_m": b["lo_m"], "hi_m": b["hi_m"]}
@@ -497,13 +502,13 @@ def markdown(result: dict) -> str:
     fp = result["footprint"]
     if fp["source"]:
         lines += ["", f"Where the content lies ({fp['source']}; training frames at {res[0]}): share of pixels",
-                  "", "| camera | inner cells | outer cells | beyond the grid | pixels per cell at 5-20 m |",
-                  "|---|---|---|---|---|"]
+                  "", "| camera | inner cells | outer cells | beyond the grid | pixels per cell at 5-20 m | labelled |",
+                  "|---|---|---|---|---|---|"]
         for cam, f in fp["cameras"].items():
             mids = [b["pixels_per_cell"] for b in f["bins"] if b["lo_m"] in (5.0, 10.0) and b["pixels_per_cell"]]
             lines.append(f"| {printable(cam)} | {_fmt(f['shares']['inner'] * 100, 1)}% | "
                          f"{_fmt(f['shares']['outer'] * 100, 1)}% | {_fmt(f['shares']['beyond'] * 100, 1)}% | "
-                         f"{_fmt(float(np.mean(mids)) if mids else None, 1)} |")
+                         f"{_fmt(float(np.mean(mids)) if mids else None, 1)} | {_fmt(f['labelled'] * 100, 1)}% |")
     return "\n".join(lines) + "\n"
 
 

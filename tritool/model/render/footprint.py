@@ -91,12 +91,21 @@ def pixel_footprints(depth: np.ndarray, K: np.ndarray, T_ego_cam: np.ndarray, gr
 
 
 def footprint_statistics(depth: np.ndarray, K: np.ndarray, T_ego_cam: np.ndarray, grid: GridSpec,
-                         n_samples: int, near: float = 0.3, bin_edges=DEPTH_BIN_EDGES_M) -> dict:
+                         n_samples: int, near: float = 0.3, bin_edges=DEPTH_BIN_EDGES_M,
+                         labelled_only: bool = False) -> dict:
     """One camera's summary: the share of pixels per region, and per depth bin [lo, hi) metres the share of
     pixels there and the median footprint_m, cell_m, pixels_per_cell, samples_per_cell, sample_spacing_m of
-    its in-box pixels (None where the bin has none)."""
+    its in-box pixels (None where the bin has none).
+
+    labelled_only: depth is a sparse label (LiDAR points projected into the image), where 0 means "no point
+    here", not "sky": shares are then of the labelled pixels, and `labelled` says how many those are. A dense
+    map (rendered depth, the synthetic sample's) counts a pixel without a surface as beyond the grid."""
     px = pixel_footprints(depth, K, T_ego_cam, grid, n_samples, near)
-    n = px["region"].size
+    has = np.isfinite(px["depth_m"])
+    labelled = float(has.sum()) / has.size
+    if labelled_only:
+        px = {k: v[has] for k, v in px.items()}
+    n = max(int(px["region"].size), 1)
     shares = {name: float((px["region"] == k).sum()) / n for k, name in enumerate(REGIONS)}
     bins = []
     d = px["depth_m"]
@@ -108,4 +117,5 @@ def footprint_statistics(depth: np.ndarray, K: np.ndarray, T_ego_cam: np.ndarray
         for key in ("footprint_m", "cell_m", "pixels_per_cell", "samples_per_cell", "sample_spacing_m"):
             entry[key] = float(np.median(px[key][box])) if box.any() else None
         bins.append(entry)
-    return {"pixels": n, "no_surface": float((~np.isfinite(d)).sum()) / n, "shares": shares, "bins": bins}
+    return {"pixels": int(px["region"].size), "labelled": labelled, "labelled_only": labelled_only,
+            "no_surface": float((~np.isfinite(d)).sum()) / n, "shares": shares, "bins": bins}
