@@ -133,7 +133,8 @@ def _cpu_real() -> ModelConfig:
     And learned queries, which the autoencoder sweep (stage b, 300 fit steps on that frame) chose: 21.27 ->
     26.28 dB at 64x96, where encoder stride 2 / 1, a space-to-depth RGB skip, 8 pillar points and a 64-wide
     lifting each moved it by -0.4..+0.5 dB. On a held-out frame of a static rig (real-3cam-split) +4.0 dB; on
-    the moving synthetic sample's held-out scene -0.1 dB PSNR, +0.012 SSIM (README "Capacity ladder")."""
+    the moving synthetic sample's held-out scene -0.1 dB PSNR, +0.012 SSIM (-0.04 dB with 10-minute fits):
+    no loss beyond noise (README "Capacity ladder")."""
     cfg = _cpu_small()
     return dataclasses.replace(
         cfg, name="cpu-real",
