@@ -53,3 +53,20 @@ def test_footprint_statistics_on_a_hand_made_depth_map():
     assert by_bin[(40.0, 80.0)]["share_outer"] == 5 / 25 and by_bin[(80.0, 160.0)]["share_beyond"] == 5 / 25
     assert by_bin[(80.0, 160.0)]["footprint_m"] is None  # nothing of that bin inside the box
     assert math.isclose(sum(b["share"] for b in stats["bins"]) + stats["no_surface"], 1.0)
+
+
+def test_footprint_shares_pool_over_frames_by_the_pixels_each_counted():
+    """bench capacity pools a camera's frames: sparse labels weigh each frame by its labelled pixels, so
+    10 inner of 20 labelled and 5 inner of 5 give 15 / 25, not the mean of 0.5 and 1.0."""
+    from tritool.bench.capacity import _mean_stats
+
+    K, T = _camera()
+    grid = get_preset("cpu-small").grid_spec()
+    a = footprint_statistics(_depth(), K, T, grid, n_samples=16, labelled_only=True)  # 20 labelled, 10 inner
+    d = np.zeros((5, 5))
+    d[2] = 10.0  # 5 labelled pixels, all inner
+    b = footprint_statistics(d, K, T, grid, n_samples=16, labelled_only=True)
+    assert (a["pixels"], a["shares"]["inner"], b["pixels"], b["shares"]["inner"]) == (20, 0.5, 5, 1.0)
+    pooled = _mean_stats([a, b])
+    assert pooled["pixels"] == 25 and pooled["shares"]["inner"] == pytest.approx(15 / 25)
+    assert pooled["shares"]["beyond"] == pytest.approx(5 / 25) and pooled["labelled"] == pytest.approx((20 + 5) / 50)

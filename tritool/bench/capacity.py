@@ -408,9 +408,13 @@ def _mean_stats(per: list[dict]) -> dict:
     """Footprint statistics of one camera averaged over frames (shares: means; medians: means of medians)."""
     if len(per) == 1:
         return per[0]
-    out = {"pixels": sum(p["pixels"] for p in per), "no_surface": float(np.mean([p["no_surface"] for p in per])),
+    # shares weighted by the pixels each frame counted: equal for dense maps, the labelled pixels for sparse
+    # labels (a frame whose camera got few LiDAR points should not weigh as much as one with many)
+    w = np.array([p["pixels"] for p in per], dtype=np.float64)
+    w = w / w.sum() if w.sum() > 0 else np.full(len(per), 1.0 / len(per))
+    out = {"pixels": sum(p["pixels"] for p in per), "no_surface": float(np.dot(w, [p["no_surface"] for p in per])),
            "labelled": float(np.mean([p["labelled"] for p in per])), "labelled_only": per[0]["labelled_only"],
-           "shares": {k: float(np.mean([p["shares"][k] for p in per])) for k in per[0]["shares"]}, "bins": []}
+           "shares": {k: float(np.dot(w, [p["shares"][k] for p in per])) for k in per[0]["shares"]}, "bins": []}
     for i, b in enumerate(per[0]["bins"]):
         e = {"lo_m": b["lo_m"], "hi_m": b["hi_m"]}
         for k in b:

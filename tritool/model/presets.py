@@ -78,7 +78,8 @@ class LiftingConfig:
     ffn_dim: int = 64
     pe_freqs: int = 6  # sinusoidal frequencies per axis (pi * 2^k); 2^pe_freqs >= cells per axis
     offset_scale: float = 0.05  # sampling offsets unit, in normalised image coordinates
-    # a learned embedding per query (TPVFormer's learnable TPV queries), added to the positional query;
+    # a learned embedding per query (TPVFormer's learnable TPV queries), added to the positional query (SPEC §3
+    # has position only: a departure, on in cpu-real only);
     # starts at zero, so a fresh model computes what it does without one. queries x dim parameters: pillar
     # 8,192 x 32 in cpu-real; the paper's dense grid would need 442,368 x 192 (85M)
     learned_queries: bool = False
