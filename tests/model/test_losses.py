@@ -11,6 +11,8 @@ from tritool.errors import TritoolError
 from tritool.model import lpips_weights
 from tritool.model.losses import ReconstructionLoss, masked_depth_l1
 
+VGG_REFERENCE = (0.5686, 0.4217)  # LPIPS-vgg (ref, p0), (ref, p1) with the converted trunk: see the test
+
 
 
 def test_l1_part_exact():
@@ -57,11 +59,11 @@ def test_missing_weights_raise_one_line_fix(tmp_path, monkeypatch):
 
 # ---- real weights -----------------------------------------------------------------------------------------
 
-def _real_weights() -> "os.PathLike":
+def _real_weights(net: str = "alex") -> "os.PathLike":
     try:
-        return lpips_weights.ensure_lpips_weights()
+        return lpips_weights.ensure_lpips_weights(net=net)
     except TritoolError as e:
-        pytest.skip(f"LPIPS AlexNet weights unavailable ({e.one_line()})")
+        pytest.skip(f"LPIPS {net} weights unavailable ({e.one_line()}; `make weights` converts them)")
 
 
 def _sdist():
@@ -89,14 +91,31 @@ def test_lpips_reference_distances(shared_data):
     assert d1 == pytest.approx(0.138, abs=1e-3)  # we get 0.13757
 
 
-def test_converted_trunk_layout_matches_torchvision_alexnet():
-    """features.{0,3,6,8,10} with torchvision's shapes, so a features-indexed load puts each conv in place."""
-    from torchvision.models import alexnet
+@pytest.mark.parametrize("net, arch, convs", [("alex", "alexnet", [0, 3, 6, 8, 10]),
+                                              ("vgg", "vgg16", [0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28])])
+def test_converted_trunk_layout_matches_torchvision(net, arch, convs):
+    """features.{conv indices} with torchvision's shapes, so a features-indexed load puts each conv in place
+    (the encoders' pretrained trunks and LPIPS load them that way)."""
+    import torchvision
 
-    feats = lpips_weights.load_trunk_features(_real_weights())
-    tv = {k: v.shape for k, v in alexnet().state_dict().items() if k.startswith("features.")}
+    feats = lpips_weights.load_trunk_features(_real_weights(net))
+    tv = {k: v.shape for k, v in getattr(torchvision.models, arch)().state_dict().items() if k.startswith("features.")}
     assert {k: v.shape for k, v in feats.items()} == tv
-    assert sorted({int(k.split(".")[1]) for k in tv}) == [0, 3, 6, 8, 10]
+    assert sorted({int(k.split(".")[1]) for k in tv}) == convs
+
+
+def test_vgg_lpips_orders_the_reference_pairs_as_alexnet_does(shared_data):
+    """LPIPS-vgg v0.1 with the converted VGG16 trunk on the LPIPS authors' example: p1 is the closer
+    distortion, as for AlexNet (0.138 vs 0.722); no published VGG value exists to pin, so the numbers this
+    conversion gives are pinned instead (measured: 0.5686 and 0.4217), which a wrong layer order would move."""
+    _real_weights("vgg")
+    folder = shared_data / "lpips_reference"
+    net = lpips_weights.build_lpips("vgg")
+    ref, p0, p1 = (_load(folder, f"ex_{n}.png") * 2 - 1 for n in ("ref", "p0", "p1"))
+    with torch.no_grad():
+        d0, d1 = net(p0, ref).item(), net(p1, ref).item()
+    assert d1 < d0
+    assert d0 == pytest.approx(VGG_REFERENCE[0], abs=1e-3) and d1 == pytest.approx(VGG_REFERENCE[1], abs=1e-3)
 
 
 def test_hwio_to_oihw_on_the_real_first_layer():
@@ -118,15 +137,18 @@ def test_hwio_to_oihw_on_the_real_first_layer():
         np.testing.assert_allclose(out[:, oy, ox], hand, rtol=1e-4, atol=1e-4)
 
 
-def test_sdist_linear_heads_equal_the_lpips_wheel():
-    """The sdist's v0.1 heads (1x1 HWIO) transpose onto the lpips wheel's own weights: same LPIPS model."""
+@pytest.mark.parametrize("net", ["alex", "vgg"])
+def test_sdist_linear_heads_equal_the_lpips_wheel(net):
+    """The sdist's v0.1 heads (1x1 HWIO) transpose onto the lpips wheel's own weights: same LPIPS model, and
+    its trunk checkpoint is the one pinned by sha256."""
     import inspect
 
     import lpips
 
-    tree, _ = lpips_weights.read_sdist_checkpoint(_sdist())
-    heads = lpips_weights.flax_to_lpips_heads(tree)
-    wheel = torch.load(os.path.join(os.path.dirname(inspect.getfile(lpips)), "weights/v0.1/alex.pth"),
+    tree, digest = lpips_weights.read_sdist_checkpoint(_sdist(), net)
+    assert digest == lpips_weights.NETS[net]["sha256"]
+    heads = lpips_weights.flax_to_lpips_heads(tree, net)
+    wheel = torch.load(os.path.join(os.path.dirname(inspect.getfile(lpips)), f"weights/v0.1/{net}.pth"),
                        map_location="cpu", weights_only=True)
     for key, value in heads.items():
         assert torch.allclose(value, wheel[key], atol=1e-6), key
