@@ -15,6 +15,7 @@ from tritool.synthetic import (
     FRONT_CAMERAS,
     REAR_CAMERAS,
     RIG,
+    SAMPLE_SCENES,
     Box,
     Road,
     Trajectory,
@@ -22,6 +23,7 @@ from tritool.synthetic import (
     generate_scene,
     make_scene,
     render_camera,
+    street_scenes,
     write_nuscenes,
     write_sample_data,
 )
@@ -404,3 +406,35 @@ def test_render_view_through_given_rays_equals_the_pinhole_render():
     np.testing.assert_array_equal(rgb2, rgb)
     np.testing.assert_array_equal(depth2, depth)
     assert (depth > 0).mean() > 0.3  # the view holds ground and boxes, not just sky
+
+
+def test_street_sets_of_other_seeds_share_no_scene_with_the_bundled_one():
+    assert street_scenes(12) == SAMPLE_SCENES
+    assert SAMPLE_SCENES[2] == ("synth-0002", 2)
+    assert street_scenes(3, seed=10000) == (("synth-10000", 10000), ("synth-10001", 10001), ("synth-10002", 10002))
+    with pytest.raises(TritoolError):
+        street_scenes(0)
+    with pytest.raises(TritoolError):
+        street_scenes(2, seed=-1)
+
+
+def test_sample_data_cli_writes_n_scenes_of_a_seed(tmp_path):
+    """`sample-data --scenes 2 --seed 500 --frames 1 --image-size 16x24`: scenes synth-0500 and synth-0501,
+    rendered as generate_scene renders seeds 500 and 501 (the same JPEG bytes); no MCAP / Waymo copies (those
+    hold the bundled set's synth-0000)."""
+    from typer.testing import CliRunner
+
+    from tritool.cli.app import app
+
+    r = CliRunner().invoke(app, ["sample-data", "--out", str(tmp_path / "sd"), "--scenes", "2", "--seed", "500",
+                                 "--frames", "1", "--image-size", "16x24", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    marker = json.loads((tmp_path / "sd" / "nuscenes" / ".tritool-synthetic").read_text())
+    assert marker["scenes"] == [["synth-0500", 500], ["synth-0501", 501]]
+    jpgs = sorted((tmp_path / "sd" / "nuscenes" / "samples" / "CAM_FRONT_WIDE").glob("*.jpg"))
+    assert [p.name.split("__")[0] for p in jpgs] == ["synthetic-synth-0500", "synthetic-synth-0501"]
+    expected = generate_scene(501, "synth-0501", n_frames=1, image_hw=(16, 24))[0].cameras[0].image_bytes
+    assert jpgs[1].read_bytes() == expected
+    assert not (tmp_path / "sd" / "mcap").exists()
+    bad = CliRunner().invoke(app, ["sample-data", "--out", str(tmp_path / "sd2"), "--scenes", "0"])
+    assert bad.exit_code != 0 and "at least 1 scene" in bad.output

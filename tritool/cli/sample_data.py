@@ -20,14 +20,18 @@ def sample_data_cmd(
                                                 "physical-ai-av: 2 clips of 1 s, 7 f-theta cameras at 72x128, 30 fps "
                                                 "H.264, in PhysicalAI-AV's layout (--seed applies); "
                                                 "dgp: scenes with a ray-cast LiDAR as a DGP SceneDataset."),
-    scenes: Optional[int] = typer.Option(None, help="planning: number of scenes (the five scenarios in turn; "
+    scenes: Optional[int] = typer.Option(None, help="sample: number of street scenes (default 12, the bundled "
+                                                    "set); planning: number of scenes (the five scenarios in turn; "
                                                     "default 120); dgp: default 2 (the last is the val split)."),
-    seed: int = typer.Option(0, help="planning, dgp, physical-ai-av: seed of the set (same seed and options, "
-                                     "same bytes)."),
-    frames: Optional[int] = typer.Option(None, help="planning: frames per scene at 10 Hz (>= 61: 1 s past + 5 s "
+    seed: int = typer.Option(0, help="sample: seed of the first street scene (scene i is seed + i, named "
+                                     "synth-<seed + i>; 0 with 12 scenes is the bundled set); planning, dgp, "
+                                     "physical-ai-av: seed of the set (same seed and options, same bytes)."),
+    frames: Optional[int] = typer.Option(None, help="sample: frames per street scene at 10 Hz (default 8); "
+                                                    "planning: frames per scene at 10 Hz (>= 61: 1 s past + 5 s "
                                                     "future; default 71); frames 10 .. frames-51 are the anchors. "
                                                     "dgp: default 3."),
-    image_size: Optional[str] = typer.Option(None, help="planning: rendered image size HxW (default 48x72); dgp: "
+    image_size: Optional[str] = typer.Option(None, help="sample: rendered image size HxW (default 160x256); "
+                                                        "planning: rendered image size HxW (default 48x72); dgp: "
                                                         "default 160x256."),
     cams: Optional[str] = typer.Option(None, help="front (the 4 front-facing cameras) or all (7); default: front "
                                                   "for planning, all for dgp."),
@@ -44,9 +48,15 @@ def sample_data_cmd(
 
     with user_errors():
         if scenario == "sample":
-            from tritool.synthetic import write_sample_data
+            from tritool.data.dataset import parse_hw
+            from tritool.synthetic import DEFAULT_IMAGE_HW, SAMPLE_FRAMES, street_scenes, write_sample_data
 
-            summary = write_sample_data(out, workers=workers)
+            if frames is not None and frames < 1:
+                raise TritoolError(f"--frames must be 1 or more, got {frames}")
+            summary = write_sample_data(out, n_frames=frames or SAMPLE_FRAMES,
+                                        image_hw=parse_hw(image_size) if image_size else DEFAULT_IMAGE_HW,
+                                        scenes=street_scenes(12 if scenes is None else scenes, seed),
+                                        workers=workers)
             console.print(shown(summary if isinstance(summary, str) else f"wrote sample data to {out}: {summary}"),
                           soft_wrap=True)
             return

@@ -16,6 +16,7 @@ from .generate import (
     SAMPLE_SCENES,
     generate_sample_scenes,
     generate_scene,
+    street_scenes,
     write_sample_data,
 )
 from .nuscenes_writer import write_nuscenes
@@ -27,5 +28,5 @@ __all__ = [
     "CAMERA_NAMES", "DEFAULT_DEPTH_SCALE", "DEFAULT_IMAGE_HW", "FRONT_CAMERAS", "HELD_OUT_SCENE", "REAR_CAMERAS",
     "RIG", "SAMPLE_FRAMES", "SAMPLE_SCENES", "Box", "CameraSpec", "Mover", "Road", "SceneSpec", "Trajectory",
     "camera_spec", "generate_sample_scenes", "generate_scene", "make_scene", "render_camera",
-    "render_view", "rig_cameras", "write_nuscenes", "write_sample_data",
+    "render_view", "rig_cameras", "street_scenes", "write_nuscenes", "write_sample_data",
 ]

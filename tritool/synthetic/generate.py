@@ -33,7 +33,17 @@ GENERATOR_VERSION = 1
 # Twelve short scenes rather than a few long ones: at 10 Hz consecutive frames are nearly the same view, so
 # held-out quality grows with the number of scenes (measured: 5 x 16 frames -> 12 x 8 frames, ~same bytes,
 # +0.25 to +0.35 dB more held-out PSNR over the mean colour at 600 cpu-small steps).
-SAMPLE_SCENES: tuple[tuple[str, int], ...] = tuple((f"synth-{i:04d}", i) for i in range(12))
+def street_scenes(n: int, seed: int = 0) -> tuple[tuple[str, int], ...]:
+    """(name, seed) of n street scenes from `seed` on: scene i is seed + i, named synth-<seed + i> (4 digits at
+    least), so sets of other seeds never share a scene or a name with the bundled one (seed 0, 12 scenes)."""
+    if n < 1 or seed < 0:
+        raise TritoolError(f"a street set needs at least 1 scene and a seed >= 0, got {n} scenes from seed {seed}")
+    if seed + n > 2**31:
+        raise TritoolError(f"scene seeds must stay below 2^31, got {seed} + {n}")
+    return tuple((f"synth-{seed + i:04d}", seed + i) for i in range(n))
+
+
+SAMPLE_SCENES: tuple[tuple[str, int], ...] = street_scenes(12)
 SAMPLE_FRAMES = 8
 SAMPLE_JPEG_QUALITY = 90
 HELD_OUT_SCENE = "synth-0002"  # the demo's held-out scene; the other eleven train
