@@ -53,10 +53,13 @@ def sample_data_cmd(
 
             if frames is not None and frames < 1:
                 raise TritoolError(f"--frames must be 1 or more, got {frames}")
-            summary = write_sample_data(out, n_frames=frames or SAMPLE_FRAMES,
-                                        image_hw=parse_hw(image_size) if image_size else DEFAULT_IMAGE_HW,
-                                        scenes=street_scenes(12 if scenes is None else scenes, seed),
-                                        workers=workers)
+            street = street_scenes(12 if scenes is None else scenes, seed)
+            with progress() as bar:
+                task = bar.add_task("render", total=len(street), info="")
+                summary = write_sample_data(out, n_frames=frames or SAMPLE_FRAMES,
+                                            image_hw=parse_hw(image_size) if image_size else DEFAULT_IMAGE_HW,
+                                            scenes=street, workers=workers,
+                                            progress=lambda done, total: bar.update(task, completed=done))
             console.print(shown(summary if isinstance(summary, str) else f"wrote sample data to {out}: {summary}"),
                           soft_wrap=True)
             return

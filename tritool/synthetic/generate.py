@@ -16,7 +16,7 @@ import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import encode_depth_png, encode_jpeg
@@ -132,20 +132,29 @@ def generate_sample_scenes(
     scenes: Sequence[tuple[str, int]] = SAMPLE_SCENES,
     jpeg_quality: int = SAMPLE_JPEG_QUALITY,
     workers: int | None = 1,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, list[Frame]]:
     """The bundled scenes as {name: frames}; other layouts (MCAP, Waymo v2) can reuse one of them.
 
     workers > 1 renders scenes in parallel processes (None: one per scene, at most the CPU count); the
-    output does not depend on it.
+    output does not depend on it. progress(done, total) is called after each scene.
     """
     jobs = [(seed, name, n_frames, tuple(image_hw), jpeg_quality) for name, seed in scenes]
     if workers is None:
         workers = min(len(jobs), os.cpu_count() or 1)
+    results: list[list[Frame]] = []
     if workers <= 1 or len(jobs) <= 1:
-        return {job[1]: _generate_job(job) for job in jobs}
+        for job in jobs:
+            results.append(_generate_job(job))
+            if progress:
+                progress(len(results), len(jobs))
+        return {job[1]: frames for job, frames in zip(jobs, results)}
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-        results = list(pool.map(_generate_job, jobs))
+        for frames in pool.map(_generate_job, jobs):  # in order, so each scene reports as it lands
+            results.append(frames)
+            if progress:
+                progress(len(results), len(jobs))
     return {job[1]: frames for job, frames in zip(jobs, results)}
 
 
@@ -176,6 +185,7 @@ def write_sample_data(
     jpeg_quality: int = SAMPLE_JPEG_QUALITY,
     frames_by_scene: dict[str, list[Frame]] | None = None,
     workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Write the sample set's nuScenes copy to `<out_dir>/nuscenes/` (byte-identical on every run).
 
@@ -187,7 +197,7 @@ def write_sample_data(
 
     out_dir = Path(out_dir)
     if frames_by_scene is None:
-        frames_by_scene = generate_sample_scenes(n_frames, image_hw, scenes, jpeg_quality, workers)
+        frames_by_scene = generate_sample_scenes(n_frames, image_hw, scenes, jpeg_quality, workers, progress)
     nus = out_dir / "nuscenes"
     _clear_ours(nus)
     info = write_nuscenes(frames_by_scene, nus)
