@@ -46,6 +46,37 @@ def fit_args(shards: Path, run_dir: Path, steps: int | None, budget_min: float) 
             *(["--steps", str(steps)] if steps else []), "--time-budget-min", f"{budget_min:g}"]
 
 
+def heldout_verdict(metrics_path: Path, cam_set: str = "7", resolution: str = "64x96") -> list[str]:
+    """The demo's last word: the triplane on the held-out scene against copying the previous frame (on the same
+    images: a log's first frame has none) and against the equal-budget and mean-colour floors, from
+    eval-recon's metrics.json."""
+    import json
+
+    try:
+        doc = json.loads(Path(metrics_path).read_text())
+    except (OSError, ValueError):
+        return [f"(no metrics at {metrics_path})"]
+    rows = {r["method"]: r for r in doc.get("summary", [])
+            if str(r.get("cam_set")) == cam_set and r.get("resolution") == resolution}
+    if not {"triplane", "previous_frame", "equal_budget"} <= set(rows):
+        return [f"(metrics.json has no {cam_set}-camera {resolution} rows)"]
+    prev = rows["previous_frame"]
+    same = prev.get("triplane_same_images", {})
+    tri_p, prev_p = float(same.get("psnr_mean", "nan")), float(prev["psnr_mean"])
+    lead = tri_p - prev_p
+    scenes = ", ".join(doc.get("heldout_scenes") or doc.get("scenes") or [])
+    return [
+        f"\nheld-out scene {scenes} (never trained on), {cam_set} cameras at {resolution}, the {prev['images']} images "
+        f"that have a previous frame:",
+        f"  triplane        {tri_p:6.2f} dB / {float(same.get('ssim_mean', 'nan')):.3f} SSIM",
+        f"  previous frame  {prev_p:6.2f} dB / {float(prev['ssim_mean']):.3f} SSIM (copying the frame 0.1 s before)",
+        f"  -> the triplane {'beats' if lead > 0 else 'does not beat'} copying the previous frame ({lead:+.2f} dB)",
+        f"  equal budget    {float(rows['equal_budget']['psnr_mean']):6.2f} dB (bicubic from as many floats as the "
+        f"triplane's {doc.get('triplane_floats', 0):,}; all {rows['equal_budget']['images']} images), mean colour "
+        f"{float(rows['mean_colour']['psnr_mean']):.2f} dB",
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("runs/demo"))
@@ -72,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     except subprocess.CalledProcessError as e:
         print(f"demo step failed with exit code {e.returncode}", file=sys.stderr)
         return e.returncode
+    for line in heldout_verdict(out / "eval" / "metrics.json"):
+        print(line)
     print(f"\ndemo done in {(time.perf_counter() - t0) / 60:.1f} min: report {report / 'index.html'}, "
           f"metrics {out / 'eval' / 'metrics.json'}, tokens {tokens}, Rerun recording {out / 'demo.rrd'} "
           f"(tritool view ... --serve, or rerun {out / 'demo.rrd'})")
