@@ -17,6 +17,10 @@ capacity ladder's cached `ae-<hash>` runs):
 3. study.json, study.md (one row per run, the capacity ladder's columns) and study.png (held-out and training
    PSNR against training scenes, log scale, with the floors).
 
+`--split-seeds 2,5` instead: a moving rig's frame-level hold-out (real-3cam-split's protocol on a rig that moves):
+each of those street scenes split into its first `--split-train-frames` frames (trained) and the next frame (held
+out, its previous frame the last trained one); one `bench capacity` per encoder; split.json, split.md.
+
 Equal minutes: `--minutes M` trains each autoencoder under `fit --time-budget-min M` (fair only on a quiet
 machine); `--steps-of name=N,...` gives each encoder the step count that M minutes reach on a quiet machine
 (measure it once with `--minutes`, or from fit's steps/s), so a busy machine changes the wall time and not the
@@ -79,14 +83,43 @@ def prepare(work: Path, sizes: list[int], heldout: int, seed: int, frames_per_sc
     return shards
 
 
+def prepare_split(work: Path, seeds: list[int], train_frames: int) -> tuple[Path, list[str], list[str]]:
+    """A moving rig's frame-level hold-out, as real-3cam-split is for a static one: each street scene of `seeds`
+    (frames rendered exactly as the sample set renders them) split into synth-<seed>-f0<k> (its first
+    `train_frames` frames, trained) and synth-<seed>-f<k> (the next frame, held out). Returns (shards, trained
+    scenes, held-out scenes); the previous frame of a held-out frame is the last trained one (the log-split
+    rule of eval-recon)."""
+    from tritool.synthetic import generate_scene, write_nuscenes
+
+    src, shards = work / f"split-{'-'.join(map(str, seeds))}", work / f"split-shards-{'-'.join(map(str, seeds))}"
+    train = [f"synth-{s:04d}-f0{train_frames - 1}" for s in seeds]
+    held = [f"synth-{s:04d}-f{train_frames}" for s in seeds]
+    if not (src / ".done").exists():
+        frames = {}
+        for s, tr, he in zip(seeds, train, held):
+            fr = generate_scene(s, f"synth-{s:04d}", n_frames=train_frames + 1)
+            frames[tr], frames[he] = fr[:train_frames], fr[train_frames:]
+        write_nuscenes(frames, src)
+        (src / ".done").write_text("")
+    if not (shards / "manifest.json").exists():
+        tritool("ingest", str(src), "--format", "nuscenes", "--out", str(shards), "--val-scenes", ",".join(held))
+    return shards, train, held
+
+
 def run_one(work: Path, shards: Path, encoder: str, size: int, a) -> Path:
     out = work / f"{encoder}-{size}"
     if (out / "capacity.json").exists():
         return out
     held = scene_names(a.seed, a.heldout, max(a.sizes))
+    return run_capacity(out, shards, encoder, scene_names(a.seed, size) + held, held, a.frames, a)
+
+
+def run_capacity(out: Path, shards: Path, encoder: str, scenes: list[str], held: list[str], frames: int, a) -> Path:
+    if (out / "capacity.json").exists():
+        return out
     args = ["bench", "capacity", "--data", str(shards), "--work", str(out), "--preset", a.preset, "--stages", "b,c",
-            "--scenes", ",".join(scene_names(a.seed, size) + held), "--val-scenes", ",".join(held),
-            "--frames", str(a.frames), "--threads", str(a.threads)]
+            "--scenes", ",".join(scenes), "--val-scenes", ",".join(held),
+            "--frames", str(frames), "--threads", str(a.threads)]
     steps = a.steps_of.get(encoder, a.steps)
     if steps:
         args += ["--ae-steps", str(steps)]
@@ -125,11 +158,12 @@ def _num(v):
     return float(v)  # capacity.json writes non-finite numbers as "inf" / "nan", which float() reads
 
 
-def report(work: Path, rows: list[dict], a) -> None:
-    (work / "study.json").write_text(json.dumps({"rows": rows, "args": {k: v for k, v in vars(a).items()
-                                                                         if k != "work"}}, indent=1, default=str))
+def report(work: Path, rows: list[dict], a, name: str = "study", what: str | None = None) -> None:
+    (work / f"{name}.json").write_text(json.dumps({"rows": rows, "args": {k: v for k, v in vars(a).items()
+                                                                           if k != "work"}}, indent=1, default=str))
+    what = what or f"held-out scenes: {a.heldout} (seeds {a.seed + max(a.sizes)}..)"
     lines = ["# Held-out reconstruction against training scenes", "",
-             f"preset `{a.preset}`, held-out scenes: {a.heldout} (seeds {a.seed + max(a.sizes)}..), "
+             f"preset `{a.preset}`, {what}, "
              f"{rows[0]['heldout_frames'] if rows else 0} held-out frames scored; PSNR / SSIM (dB).", "",
              "| encoder | training scenes | steps | CPU-s/step | res | (b) training frames | (c) held out | b - c | "
              "previous frame | equal budget | mean colour | c - previous frame |",
@@ -154,9 +188,12 @@ def report(work: Path, rows: list[dict], a) -> None:
             g = r["generalisation_loss_per_camera_db"]
             lines.append(f"| {r['encoder']} | {r['train_scenes']} | " + " | ".join(
                 f"{g[c]:.2f}" if c in g else "-" for c in cams) + " |")
-    lines += ["", "Picture strips: `<encoder>-<scenes>/strip_b.png` (training frames), `strip_c.png` (held out)."]
-    (work / "study.md").write_text("\n".join(lines) + "\n")
-    plot(work / "study.png", first)
+    folders = sorted({r["folder"] for r in rows})
+    lines += ["", "Picture strips (ground truth | reconstruction | error x4 | depth, rows = cameras): "
+              + ", ".join(f"`{f}/strip_b.png` (training frames), `{f}/strip_c.png` (held out)" for f in folders)]
+    (work / f"{name}.md").write_text("\n".join(lines) + "\n")
+    if name == "study":
+        plot(work / "study.png", first)
 
 
 def plot(path: Path, rows: list[dict]) -> None:
@@ -215,6 +252,10 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=32, help="frames scored in (b) and in (c)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], help="extra fit --set for every run")
+    ap.add_argument("--split-seeds", default=None,
+                    help="instead of the scaling curve: these street scenes, each split into its first "
+                         "--split-train-frames frames (trained) and the next one (held out)")
+    ap.add_argument("--split-train-frames", type=int, default=2)
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
     a.sizes = sorted({int(s) for s in a.sizes.split(",") if s.strip()})
@@ -226,6 +267,8 @@ def main(argv=None) -> int:
     for e in encoders:
         encoder_sets(e)
     a.work.mkdir(parents=True, exist_ok=True)
+    if a.split_seeds:
+        return split_study(a, encoders)
     shards = None if a.report_only else prepare(a.work, a.sizes, a.heldout, a.seed, a.frames_per_scene,
                                                  a.image_size)
     rows = []
@@ -241,6 +284,28 @@ def main(argv=None) -> int:
     rows.sort(key=lambda r: (r["resolution"] != first_res, r["encoder"], r["train_scenes"]))
     report(a.work, rows, a)
     print(f"wrote {a.work / 'study.md'}, {a.work / 'study.json'}, {a.work / 'study.png'}")
+    return 0
+
+
+def split_study(a, encoders: list[str]) -> int:
+    seeds = [int(x) for x in a.split_seeds.split(",") if x.strip()]
+    rows = []
+    shards = train = held = None
+    if not a.report_only:
+        shards, train, held = prepare_split(a.work, seeds, a.split_train_frames)
+    for enc in encoders:
+        out = a.work / f"split-{enc}"
+        if shards is not None:
+            run_capacity(out, shards, enc, train + held, held, a.split_train_frames * len(seeds), a)
+        if (out / "capacity.json").exists():
+            cap = json.loads((out / "capacity.json").read_text())
+            rows += [row_of(out, enc, len(cap["train_frames"]), res) for res in cap["resolutions"]]
+    first_res = rows[0]["resolution"] if rows else None
+    rows.sort(key=lambda r: (r["resolution"] != first_res, r["encoder"]))
+    report(a.work, rows, a, name="split", what=f"moving rig, frame-level hold-out: street scenes {seeds}, the first "
+                                                 f"{a.split_train_frames} frames trained, the next held out "
+                                                 "(\"training scenes\" column: training frames)")
+    print(f"wrote {a.work / 'split.md'}, {a.work / 'split.json'}")
     return 0
 
 
