@@ -113,7 +113,7 @@ def main(argv=None) -> dict:
     sys.path.insert(0, str(ROOT))
     from tritool.data.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
-    from tritool.engine.threads import cores_per_process
+    from tritool.machine import cores_per_process
 
     cores = cores_per_process()
     known = {"before": (cores, {}), "after": (None, {}), "passive": (cores, {"OMP_WAIT_POLICY": "PASSIVE"}),

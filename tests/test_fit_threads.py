@@ -8,8 +8,9 @@ import pytest
 from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import tiny_fit_config
 from tritool.data.ingest import IngestOptions, ingest
-from tritool.engine import threads as threads_mod
-from tritool.engine.threads import choose_threads, idle_cores, resolve_threads
+from tritool import machine as machine_mod
+from tritool.engine.threads import choose_threads, resolve_threads
+from tritool.machine import idle_cores
 from tritool.engine.train import fit
 from tritool.errors import TritoolError
 
@@ -20,21 +21,21 @@ def test_choose_threads_by_hand():
 
 
 def test_idle_cores_from_the_kernel_counters(monkeypatch):
-    monkeypatch.setattr(threads_mod.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(machine_mod.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     # ticks: user nice system idle iowait irq softirq steal; cpu2 is outside the affinity mask
     before = "cpu  0 0 0 0 0 0 0 0\ncpu0 100 0 0 100 0 0 0 0\ncpu1 0 0 0 50 0 0 0 0\ncpu2 0 0 0 0 0 0 0 0\nintr 5\n"
     after = ("cpu  0 0 0 0 0 0 0 0\ncpu0 140 50 0 100 0 0 0 10\ncpu1 10 0 0 70 20 0 0 0\n"
              "cpu2 0 0 0 100 0 0 0 0\nintr 9\n")
     reads = iter([before, after])
     slept = []
-    read = lambda: threads_mod.parse_cpu_times(next(reads))  # noqa: E731
+    read = lambda: machine_mod.parse_cpu_times(next(reads))  # noqa: E731
     # cpu0: 100 busy ticks (user, nice, steal), 0 idle -> 0; cpu1: 10 user, 20 idle + 20 iowait -> 40/50
     assert idle_cores(0.1, read=read, sleep=slept.append) == pytest.approx(0.8) and slept == [0.1]
-    assert idle_cores(read=lambda: None) is None and threads_mod.read_cpu_times("/nonexistent/stat") is None
+    assert idle_cores(read=lambda: None) is None and machine_mod.read_cpu_times("/nonexistent/stat") is None
 
 
 def test_resolve_threads_precedence(monkeypatch):
-    monkeypatch.setattr(threads_mod, "cores_per_process", lambda: 2)
+    monkeypatch.setattr(machine_mod, "cores_per_process", lambda: 2)
     probe = lambda: 0.9  # noqa: E731  one core busy
     assert resolve_threads(3, {"OMP_NUM_THREADS": "1"}, probe).as_dict() == {
         "threads": 3, "chosen_by": "--threads", "cores": 2, "idle_cores": None}
@@ -61,8 +62,8 @@ def test_fit_records_the_probes_choice(shards, tmp_path, monkeypatch):
     import torch
 
     monkeypatch.delenv("OMP_NUM_THREADS")
-    monkeypatch.setattr(threads_mod, "cores_per_process", lambda: 2)
-    monkeypatch.setattr(threads_mod, "idle_cores", lambda: 0.6)  # the machine is busy: one thread
+    monkeypatch.setattr(machine_mod, "cores_per_process", lambda: 2)
+    monkeypatch.setattr(machine_mod, "idle_cores", lambda: 0.6)  # the machine is busy: one thread
     seen = []
     before = torch.get_num_threads()
     events = []

@@ -359,7 +359,7 @@ class FrameDataset(torch.utils.data.Dataset):
 def auto_workers() -> int:
     """DataLoader workers when none are asked for: one core per process stays with the training step,
     up to 4 decode (0 on a one-core machine); under torchrun the machine's cores are split between ranks."""
-    from tritool.engine.threads import cores_per_process
+    from tritool.machine import cores_per_process
 
     return max(0, min(4, cores_per_process() - 1))
 

@@ -39,7 +39,8 @@ from tritool.engine.budget import (BUDGET_MARGIN, BUDGET_PROBE_STEPS, Plan, Time
 from tritool.engine.checkpoint import (CKPT_DIR, CONFIG, FINAL, METRICS, build_model, checkpoints, config_of,  # noqa: F401
                                        load_checkpoint, load_model, run_artefacts, run_config, save_checkpoint)
 from tritool.engine.config import FitConfig
-from tritool.engine.threads import ThreadChoice, check_threads, cores_per_process, resolve_threads
+from tritool import machine
+from tritool.engine.threads import ThreadChoice, check_threads, resolve_threads
 from tritool.errors import TritoolError
 
 
@@ -289,10 +290,10 @@ def _fit(data, run_dir, cfg, resume, on_step, device, on_event, clock) -> dict:
         first_choice = saved.get("thread_choice") if isinstance(saved.get("thread_choice"), dict) else None
         if first_choice is not None and "threads" in first_choice:
             threads = ThreadChoice(check_threads(first_choice["threads"], f"{ck}: thread_choice.threads"),
-                                   "the run's record", cores_per_process())
+                                   "the run's record", machine.cores_per_process())
         else:  # a run from before the count was recorded ran with torch's default
             threads = ThreadChoice(torch.get_num_threads(), "torch's default (the run recorded no count)",
-                                   cores_per_process())
+                                   machine.cores_per_process())
             first_choice = None
     else:
         train_scenes, heldout = run_scenes(data, cfg.train.val_scenes)
