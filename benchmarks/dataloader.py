@@ -139,7 +139,7 @@ def _rig_cameras(rig: str):
 
 def write_shards(rig: str, n_frames: int, out: Path) -> str:
     from tritool.data.frame import CameraImage, Frame
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources.base import Source, Unit
     from tritool.geometry.se3 import make_T
 

@@ -61,12 +61,12 @@ def main(argv=None) -> dict:
 
     # export throughput on the bundled sample scene, untrained weights (speed does not depend on them)
     from tritool.data.dataset import load_view
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.shards import ShardSet
     from tritool.data.sources import open_source
     from tritool.engine.config import get_fit_preset
     from tritool.engine.train import save_checkpoint
-    from tritool.tokens.export import ExportOptions, export_tokens
+    from tritool.jobs.export_tokens import ExportOptions, export_tokens
 
     with tempfile.TemporaryDirectory() as t:
         tmp = Path(t)

@@ -111,7 +111,7 @@ def main(argv=None) -> dict:
     a.steps = a.steps or (4 if a.quick else 60)
     a.skip = a.skip if a.skip is not None else (1 if a.quick else 10)
     sys.path.insert(0, str(ROOT))
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
     from tritool.machine import cores_per_process
 

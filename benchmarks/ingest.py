@@ -66,7 +66,7 @@ def _time_cp(src: Path, dst: Path) -> float:
 
 
 def _time_ingest(src: Path, out: Path, fmt: str, workers: int, engine: str = "local") -> float:
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
 
     _warm(_files(src))
@@ -80,7 +80,7 @@ def _time_resume(src: Path, out: Path, fmt: str, workers: int) -> dict:
     """A rerun of a finished ingest (every unit skipped, the manifest rebuilt), against re-hashing its
     shards: what the rerun would cost if it verified every shard's sha256 (records from pool workers
     are re-hashed; those written after their shards' fsync are size-checked)."""
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.store.writer import sha256_file
     from tritool.data.sources import open_source
 
@@ -129,7 +129,7 @@ def build_sources(tmp: Path, copies: int, real: Path | None = None, frames_per_s
     MCAP file each) of that many frames, 0.5 s apart, as real logs hold tens of frames per scene; 1 keeps
     each copy its own scene (per-unit costs count the most)."""
     from tritool.data.shards import ShardSet
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
     from tritool.synthetic.nuscenes_writer import write_nuscenes
     from tritool.synthetic.write_mcap import write_mcap

@@ -31,7 +31,7 @@ import json, resource, sys, time
 from pathlib import Path
 sys.path.insert(0, {root!r})
 from mcap.reader import make_reader
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources import open_source
 
 def rss_mb():

@@ -15,7 +15,7 @@ Measured in one process, alternating, --repeats times each (best and median repo
   decode  every frame of the 7 MP4s decoded by PyAV alone (the library ingest uses, the same thread
           settings: thread_type AUTO, thread_count 0), each opened as a stream inside its chunk zip, as
           ingest opens it; no pixel conversion.
-  ingest  `tritool.data.ingest.ingest` of the clip with the defaults: frames at 10 Hz, JPEG quality 95
+  ingest  `tritool.jobs.ingest.ingest` of the clip with the defaults: frames at 10 Hz, JPEG quality 95
           (RGB conversion + libjpeg-turbo encode on 2 threads while the next frames decode), shards,
           manifest; into a fresh folder each time.
 Reported: seconds, frames/s (video frames decoded, images stored), and ratio = decode_s / ingest_s, i.e.
@@ -88,7 +88,7 @@ def decode_alone(root: Path) -> tuple[float, int]:
 
 
 def ingest_once(root: Path, out: Path) -> tuple[float, dict]:
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
 
     if out.exists():

@@ -29,7 +29,7 @@ def train_tiny(shards, run_dir, steps: int = 4, extra=()):
 def tiny_run_on_three_scenes(tmp_path_factory, steps: int = 3):
     """Shards of scenes a, b, c (manifest val = c, 2 frames each) and a tiny run trained on a, b: (run, shards)."""
     from tests.data.fixtures import FakeSource
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
 
     shards = tmp_path_factory.mktemp("shards")
     ingest(FakeSource(scenes=("a", "b", "c"), n=2), shards, IngestOptions(val_scenes=["c"], command="t"))

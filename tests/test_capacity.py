@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import TINY
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 
 runner = CliRunner()
 

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import tiny_run_on_three_scenes
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.engine.evaluate import equal_budget_baseline
 
 runner = CliRunner()

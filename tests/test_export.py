@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import train_tiny
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources import open_source
 from tritool.geometry.se3 import invert_T, yaw_of
 from tritool.tokens import TokenDataset, TriplaneTokenizer

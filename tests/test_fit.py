@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from tests.data.fixtures import FakeSource
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.engine.train import StepBatchSampler, DistInfo, fit, lr_at, load_model
 
 from tests.engine_fixtures import TINY, tiny_fit_config

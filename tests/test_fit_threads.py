@@ -7,7 +7,7 @@ import pytest
 
 from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import tiny_fit_config
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool import machine as machine_mod
 from tritool.engine.threads import choose_threads, resolve_threads
 from tritool.machine import idle_cores

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource, make_frame
 from tests.engine_fixtures import TINY
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 
 runner = CliRunner()
 # FakeSource's CAM_FRONT of frame i is grey 40*i + 60; with these frame counts each scene's mean differs:

@@ -4,7 +4,7 @@ import torch
 
 from tests.data.fixtures import FakeSource
 from tritool.data.dataset import FrameDataset, parse_hw, resolve_cameras
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.errors import TritoolError
 
 RIG = ["CAM_FRONT_WIDE", "CAM_FRONT_TELE", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_REAR", "CAM_REAR_LEFT", "CAM_REAR_RIGHT"]

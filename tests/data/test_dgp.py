@@ -223,7 +223,7 @@ def test_synthetic_skew_reaches_K(synth_dgp, tmp_path):
 def test_selection_options_resume_and_other_options_do_not(tmp_path):
     """--scenes and the splits select units: a second run with more resumes the first's; --cameras changes
     what a unit holds: refused naming it."""
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.synthetic.write_dgp import write_dgp_sample
 
     src = tmp_path / "dgp"

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources import open_source
 from tritool.errors import TritoolError
 

@@ -8,9 +8,10 @@ import pytest
 
 from tests.data.fixtures import FakeSource
 from tests.data.io_frames import make_frames
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.validate import frame_problems, pose_problems
-from tritool.store.writer import ShardWriter, sha256_file
+from tritool.data.schema import FrameShardWriter
+from tritool.store.writer import sha256_file
 
 
 def test_part_records_and_manifest_are_plain_json(tmp_path):
@@ -34,7 +35,7 @@ def test_shard_sha256_matches_the_file(tmp_path, image_bytes, max_bytes):
         rng = np.random.default_rng(0)
         for f in frames:
             f.cameras[0].image_bytes = rng.integers(0, 256, image_bytes, dtype=np.uint8).tobytes()
-    w = ShardWriter(tmp_path, "u", max_bytes=max_bytes)
+    w = FrameShardWriter(tmp_path, "u", max_bytes=max_bytes)
     for f in frames:
         w.write(f)
     shards = w.close()
@@ -144,7 +145,7 @@ def test_background_write_error_surfaces_and_abort_leaves_nothing(tmp_path, monk
         real(writer, sink, hash, batch)
 
     monkeypatch.setattr(shards, "_write_batch", failing)
-    w = ShardWriter(tmp_path, "u", max_bytes=3000, max_pending_bytes=0)
+    w = FrameShardWriter(tmp_path, "u", max_bytes=3000, max_pending_bytes=0)
     with pytest.raises(TritoolError, match=r"u-0000\d\.arrow: cannot write \(No space left on device\)$"):
         for f in make_frames(8):
             w.write(f)
@@ -194,7 +195,7 @@ def test_shard_sha256_without_mmap(tmp_path, monkeypatch):
     frames = make_frames(3)
     for f in frames:
         f.cameras[0].image_bytes = bytes(range(256)) * 1200  # 307 kB: would be a mapped window
-    w = ShardWriter(tmp_path, "u")
+    w = FrameShardWriter(tmp_path, "u")
     for f in frames:
         w.write(f)
     (s,) = w.close()
@@ -227,7 +228,7 @@ def test_unit_finishing_behind_the_next_ones_fails_cleanly(tmp_path, monkeypatch
     import tritool.store.writer as shards
     from tritool.errors import TritoolError
     from tritool.store.parts import read_part
-    from tritool.store.units import UNITS_BEHIND
+    from tritool.jobs.units import UNITS_BEHIND
 
     assert UNITS_BEHIND == 2
     real = shards._finish_shard
@@ -277,14 +278,14 @@ def test_close_then_runs_in_the_writer_thread_after_the_last_shard(tmp_path):
         seen["on_disk"] = [(tmp_path / s["file"]).stat().st_size == s["bytes"] for s in shards]
         return len(shards)
 
-    w = ShardWriter(tmp_path, "u", max_bytes=3000)
+    w = FrameShardWriter(tmp_path, "u", max_bytes=3000)
     for f in make_frames(5):
         w.write(f)
     assert w.rows == 5
     assert w.close_then(then).result() > 1
     assert seen["thread"].startswith("shard-writer") and all(seen["on_disk"])
     # nothing written: then() runs at once, with no shards
-    assert ShardWriter(tmp_path, "empty").close_then(lambda shards: shards).result() == []
+    assert FrameShardWriter(tmp_path, "empty").close_then(lambda shards: shards).result() == []
 
 
 def test_nuscenes_pose_rows_hand_cases():
@@ -349,7 +350,7 @@ def test_part_record_follows_its_shards_fsync_and_resume_trusts_it(tmp_path, mon
 
 
 def test_part_record_write_failure_is_one_line_and_leaves_nothing_of_the_unit(tmp_path, monkeypatch):
-    import tritool.data.ingest as ingest_mod
+    import tritool.jobs.ingest as ingest_mod
     from tritool.store.parts import read_part
     from tritool.errors import TritoolError
 

@@ -6,7 +6,7 @@ import random
 import pytest
 
 from tests.data.io_frames import make_frames
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources import open_source
 from tritool.data.sources.waymo.tfrecord import scan_records, write_records
 from tritool.synthetic.write_mcap import RawMessage, write_mcap

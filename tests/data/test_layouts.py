@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.synthetic.generate import LAYOUT_COPY_SCENE, SAMPLE_FRAMES, WAYMO_IDS

@@ -10,7 +10,7 @@ import torch
 from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import tiny_fit_config
 from tritool.data.dataset import FrameDataset, FrameLoader, auto_workers, frame_loader
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.engine.train import DistInfo, StepBatchSampler, fit
 from tritool.errors import TritoolError
 
@@ -119,7 +119,7 @@ import sys
 import numpy as np, cv2
 from tests.data.fixtures import FakeSource
 from tritool.data.dataset import FrameDataset, FrameLoader
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 
 if __name__ == "__main__":
     ingest(FakeSource(scenes=("a",), n=3), sys.argv[1], IngestOptions(command="t"))

@@ -8,7 +8,7 @@ import pytest
 
 from tests.data.io_frames import CAMS, assert_same_frames, make_frames
 from tritool.data.frame import Frame
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from tests.data.io_frames import Rz, make_frames
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.mcap.tf import choose_vehicle_frame

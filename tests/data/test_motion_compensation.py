@@ -10,7 +10,7 @@ import torch
 from tritool.data.dataset import FrameDataset, frame_inputs, reference_poses
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import encode_jpeg
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources.base import Source, Unit
 from tritool.engine.config import TrainConfig, fit_config_from_dict, fit_config_to_dict, get_fit_preset
 from tritool.geometry.camera import make_K, project

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from tests.data.test_dgp import _nearest_per_pixel
 from tritool.data.images import decode_depth
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources import BadRecord, open_source
 from tritool.data.sources.lidar import LIDAR_DEPTH_SCALE
 from tritool.data.sources.nuscenes import NuScenesOptions

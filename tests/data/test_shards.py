@@ -8,11 +8,11 @@ from typer.testing import CliRunner
 
 from tests.data.fixtures import FakeSource, make_frame
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest, merge_manifests
+from tritool.jobs.ingest import IngestOptions, ingest, merge_manifests
 from tritool.data.schema import FRAME_SCHEMA, schema_as_json
 from tritool.data.schema import frame_to_row, row_to_frame
 from tritool.data.shards import ShardSet, assign_splits
-from tritool.store.writer import ShardWriter
+from tritool.data.schema import FrameShardWriter
 from tritool.data.sources import open_source
 from tritool.errors import TritoolError
 
@@ -119,7 +119,7 @@ def test_inspect_validate_reports_failing_rows(tmp_path):
     data = bytearray(f.cameras[0].image_bytes)
     data[len(data) // 2: len(data) // 2 + 40] = b"\x00" * 40  # scramble entropy-coded data
     f.cameras[0].image_bytes = bytes(data[:300]) + b"\xff\xd9"
-    w = ShardWriter(tmp_path / "tmp", "a")
+    w = FrameShardWriter(tmp_path / "tmp", "a")
     w.write(ds.read_frame(ds.index()[0]))
     w.write(f)
     shard = w.close()[0]

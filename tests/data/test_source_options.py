@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources import FORMATS, open_source
 from tritool.data.sources.mcap import McapOptions, McapSource
 from tritool.data.sources.nuscenes import NuScenesOptions

@@ -14,7 +14,7 @@ from tests.data.fixtures import FakeSource
 from tests.ray.sources import KillOnceSource
 from tritool.atomic import is_tmp_name
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.errors import TritoolError
 
 
@@ -96,7 +96,7 @@ def test_killed_actor_is_restarted_and_its_unit_redone(ray_cluster, tmp_path):
     the unit retried; every unit ends with one record."""
     from tests.ray.sources import load_counting, unit_killing_once
     from tritool.data.sources.base import Unit
-    from tritool.ray.runner import run_units_on_actors
+    from tritool.jobs.ray_units import run_units_on_actors
 
     log, marker = tmp_path / "loads", tmp_path / "killed"
     units = [Unit(id=u) for u in ("a", "b", "c")]

@@ -7,7 +7,7 @@ import pytest
 
 from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import train_tiny
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources import open_source
 
 XSS = "x' onerror='alert(1)"

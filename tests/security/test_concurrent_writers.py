@@ -8,7 +8,7 @@ import subprocess
 import sys
 
 from tests.data.fixtures import FakeSource
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 
 
 def _hold_lock(folder):

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource
 from tritool.cli.app import app
 from tritool.data.images import encode_jpeg
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.errors import TritoolError
 from tritool.geometry import camera
 

@@ -18,7 +18,7 @@ from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import train_tiny
 from tritool.cli.app import app
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS, check_encoded, decode_depth, decode_rgb, encode_jpeg, encode_png
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.errors import TritoolError
 
 runner = CliRunner()

@@ -12,9 +12,9 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource, make_frame
 from tritool.atomic import remove_stale_tmp, tmp_name
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
-from tritool.store.writer import ShardWriter
+from tritool.data.schema import FrameShardWriter
 from tritool.errors import TritoolError
 
 runner = CliRunner()
@@ -84,7 +84,7 @@ def test_a_users_arrow_in_the_way_is_not_overwritten(tmp_path):
         ingest(FakeSource(scenes=("a", "b")), tmp_path, IngestOptions(command="t"))
     assert theirs.read_bytes() == data
     # a tritool shard there (what `kill -9` leaves of an earlier try of unit b) is replaced as before
-    w = ShardWriter(tmp_path / "elsewhere", "b")
+    w = FrameShardWriter(tmp_path / "elsewhere", "b")
     w.write(make_frame("b", 7))
     (tmp_path / "elsewhere" / w.close()[0]["file"]).replace(theirs)
     m = ingest(FakeSource(scenes=("a", "b")), tmp_path, IngestOptions(command="t"))

@@ -10,7 +10,7 @@ import os
 import pytest
 
 from tests.data.fixtures import FakeSource
-from tritool.data.ingest import IngestOptions, ingest, merge_manifests
+from tritool.jobs.ingest import IngestOptions, ingest, merge_manifests
 from tritool.data.shards import ShardSet
 from tritool.errors import TritoolError
 

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from tests.data.fixtures import FakeSource
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.shards import ShardSet
 from tritool.store.parts import read_part
 from tritool.errors import TritoolError
@@ -137,7 +137,7 @@ def test_records_of_other_units_from_another_source_are_refused_too(tmp_path):
 
 
 def test_read_part_checks_the_fingerprint(tmp_path):
-    from tritool.data.ingest import unit_fingerprint
+    from tritool.jobs.ingest import unit_fingerprint
 
     src = FakeSource(scenes=("a",))
     ingest(src, tmp_path, IngestOptions(command="t"))

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from tritool.cli.app import app
 from tritool.errors import TritoolError
-from tritool.tokens.dataset import TokenDataset
+from tritool.tokens.reader import TokenDataset
 
 runner = CliRunner()
 
@@ -121,6 +121,6 @@ def test_a_corrupted_or_foreign_shard_is_refused(copy, sample_shards):
 
 
 def test_the_packaged_schema_is_the_committed_one(repo_root):
-    from tritool.tokens.dataset import SCHEMA_FILE
+    from tritool.tokens.schema import SCHEMA_FILE
 
     assert SCHEMA_FILE.read_bytes() == (repo_root / "schemas" / "tokens_manifest.schema.json").read_bytes()

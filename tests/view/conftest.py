@@ -15,7 +15,7 @@ from tests.engine_fixtures import train_tiny
 from tritool.cli.app import app
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import encode_jpeg, encode_png
-from tritool.data.ingest import IngestOptions, ingest
+from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources.base import Source, Unit
 from tritool.geometry.camera import make_K
 

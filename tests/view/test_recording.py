@@ -19,7 +19,7 @@ from tritool.engine.checkpoint import load_run
 from tritool.geometry.grid import cell_boundaries_ego
 from tritool.geometry.se3 import invert_T
 from tritool.metrics.report import pca_basis, pca_colours
-from tritool.tokens.dataset import TokenDataset
+from tritool.tokens.reader import TokenDataset
 from tritool.view.entities import Paths
 from tritool.view.planes import cell_vertex_colours
 
@@ -228,7 +228,7 @@ def test_spawn_without_a_display_fails_before_work(colour_shards, tmp_path, monk
 
 def test_tokens_of_other_shards_are_refused(colour_shards, with_run, tmp_path):
     from tests.view.conftest import ColourSource
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
 
     other = tmp_path / "other"
     ingest(ColourSource(scenes=("c",)), other, IngestOptions(val_scenes=["c"], command="t"))

@@ -51,7 +51,7 @@ def ensure_planning_data(work: Path, pcfg, workers: int | None, log: Callable[[s
 
 
 def ensure_shards(data_dir: Path, shards: Path, not_trained: list[str], log) -> Path:
-    from tritool.data.ingest import IngestOptions, ingest
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.shards import ShardSet
     from tritool.data.sources import open_source
 

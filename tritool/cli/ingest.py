@@ -54,8 +54,8 @@ def ingest_cmd(
     cpus_per_unit: float = typer.Option(1.0, "--cpus-per-unit", help="--engine ray: CPUs reserved per unit."),
 ):
     """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
-    from tritool.data.ingest import IngestOptions, ingest
-    from tritool.store.units import parse_part
+    from tritool.jobs.ingest import IngestOptions, ingest
+    from tritool.jobs.units import parse_part
     from tritool.data.sources import open_source
     from tritool.errors import TritoolError
 
@@ -129,7 +129,7 @@ def merge_cmd(
     import shlex
     import sys
 
-    from tritool.data.ingest import merge_manifests
+    from tritool.jobs.ingest import merge_manifests
 
     with user_errors():
         m = merge_manifests(dirs, out, shlex.join(["tritool", *sys.argv[1:]]), val_fraction, split_list(val_scenes))

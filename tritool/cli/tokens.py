@@ -83,12 +83,12 @@ def export_cmd(
                                          "(with --device cuda)."),
 ):
     """Encode every frame into a triplane and write token shards + tokens_manifest.json."""
-    from tritool.store.units import parse_part
-    from tritool.tokens.export import ExportOptions, export_tokens
+    from tritool.jobs.units import parse_part
+    from tritool.jobs.export_tokens import ExportOptions, export_tokens
 
     with user_errors():
         if engine == "ray":
-            from tritool.ray.runner import require_absolute
+            from tritool.jobs.ray_units import require_absolute
 
             require_absolute(ray_address, RUN=run_dir, **{"--data": data, "--out": out_dir})
         opts = ExportOptions(patch=_triple(patch, "--patch"), halfplane=halfplane, mode=mode, dtype=dtype, cams=cams,

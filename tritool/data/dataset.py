@@ -407,7 +407,7 @@ def worker_context():
     """Workers start from a forkserver: a fresh interpreter that has imported the data path and never ran a
     thread pool, forked per worker. Forking the caller instead copies its OpenCV / OpenMP pools mid-state:
     a forked worker hung in cv2.setNumThreads (pthread_cond_destroy on a pool condition the parent's threads
-    held), as export-tokens' scene processes did in torch's first parallel op (store/units.run_units)."""
+    held), as export-tokens' scene processes did in torch's first parallel op (jobs/units.run_units)."""
     import multiprocessing
 
     ctx = multiprocessing.get_context("forkserver")

@@ -1,7 +1,8 @@
 """The Arrow schema of tritool frame shards (format version below; `schemas/` holds the same, tested equal).
 
 One row per multi-camera frame. Matrices are row-major float64 fixed-size lists (16 for 4x4, 9 for 3x3),
-so pyarrow/DuckDB/polars read them without tritool.
+so pyarrow/DuckDB/polars read them without tritool. `FrameShardWriter` writes them (tritool.store's
+ShardWriter with this schema and row codec).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import numpy as np
 import pyarrow as pa
 
 from tritool.data.frame import CameraImage, Frame
+from tritool.store.writer import DEFAULT_MAX_SHARD_BYTES, ShardWriter
 
 FORMAT_NAME = "tritool-frames"
 FORMAT_VERSION = 1
@@ -136,3 +138,11 @@ def row_to_frame(row: dict, source_ref: str = "") -> Frame:
         cameras=cams,
         source_ref=source_ref,
     )
+
+
+class FrameShardWriter(ShardWriter):
+    """ShardWriter of frame shards: FRAME_SCHEMA rows from Frame records (frame_to_row)."""
+
+    def __init__(self, out_dir, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES, max_pending_bytes: int = 8 << 20):
+        super().__init__(out_dir, unit, max_bytes, schema=FRAME_SCHEMA, to_row=frame_to_row,
+                         max_pending_bytes=max_pending_bytes)

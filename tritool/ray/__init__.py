@@ -1,8 +1,8 @@
-"""Ray as tritool's engine past one machine: ingest and export-tokens units as Ray tasks / actors
-(`tritool.ray.runner`), and frame / token shards as Ray Datasets (`read_shards`, `read_tokens`).
+"""Ray Data readers: frame and token shards as Ray Datasets (`read_shards`, `read_tokens`, `decode_frames`).
 
-Ray is an optional extra (`pip install 'tritool[ray]'`); nothing outside this package imports it, and every
-entry point here fails in one line naming the extra when it is missing (`require_ray`).
+Ray is an optional extra (`pip install 'tritool[ray]'`); `ray` is imported only inside functions, here and in
+tritool.jobs.ray_units (ingest and export-tokens units as Ray tasks / actors, --engine ray), and every entry
+point fails in one line naming the extra when it is missing (`require_ray`).
 """
 
 from __future__ import annotations

@@ -148,7 +148,7 @@ def read_tokens(path_or_paths: str | Path | Sequence[str | Path], columns: Seque
     one run) as one Ray Dataset, one row per frame. Each folder is checked as TokenDataset checks it (its
     manifest, layout, shard schema, no frame twice); folders must share one token schema (layout, mode,
     dtype, trajectory steps), checkpoint and source data, and hold disjoint scenes."""
-    from tritool.tokens.dataset import TokenDataset
+    from tritool.tokens.reader import TokenDataset
 
     paths = [path_or_paths] if isinstance(path_or_paths, (str, Path)) else list(path_or_paths)
     if not paths:

@@ -6,13 +6,15 @@ are overwritten (deterministic names), so a killed run never leaves duplicates. 
 outlives a crash without its shards fails the size or sha256 check and its unit is redone.
 
 A part record carries the fingerprint of the run that made it and is reused only by a run with the same one
-(read_part(fingerprint=), check_other_parts); fingerprint_difference names the option that differs.
+(read_part(fingerprint=), check_other_parts); fingerprint_difference names the option that differs, as the
+job that made the fingerprint names its options (`labels`: e.g. ingest names a source option by its flag).
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Callable
 
 from tritool.atomic import write_json_atomic
 from tritool.errors import TritoolError
@@ -43,8 +45,8 @@ def _load_part(p: Path) -> dict | None:
     return rec
 
 
-# How each fingerprint entry is named in a refusal (source options: their flag, sources.option_label; the
-# rest: `--<key with dashes>`).
+# How each fingerprint entry is named in a refusal unless the job's `labels` names it (ingest names its source
+# options, `options.<name>`, by their flags); the rest: `--<key with dashes>`.
 FINGERPRINT_LABELS = {
     "format": "shard format",
     "source_format": "--format",
@@ -67,12 +69,15 @@ def _flat(fp: dict) -> dict:
     return out
 
 
-def _label(key: str, source_format=None) -> str:
-    if key.startswith("options."):  # a field of that format's options dataclass: named as its CLI flag
-        from tritool.data.sources import option_label
+Labels = Callable[[str], "str | None"]  # a fingerprint key -> how a refusal names it (None: the default)
 
-        return option_label(source_format, key[len("options."):])
-    return FINGERPRINT_LABELS.get(key, "--" + key.replace("_", "-"))
+
+def _label(key: str, labels: Labels | None = None) -> str:
+    named = labels(key) if labels is not None else None
+    if named:
+        return named
+    name = key[len("options."):] if key.startswith("options.") else key
+    return FINGERPRINT_LABELS.get(key, "--" + name.replace("_", "-"))
 
 
 def _shown(v) -> str:
@@ -80,9 +85,10 @@ def _shown(v) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
-def fingerprint_difference(recorded, wanted: dict, ignore: tuple[str, ...] = ()) -> str | None:
+def fingerprint_difference(recorded, wanted: dict, ignore: tuple[str, ...] = (),
+                           labels: Labels | None = None) -> str | None:
     """What differs between the fingerprint a part record carries and this run's, as one phrase naming the
-    first differing option (None: the same). Values are compared as JSON (tuples = lists)."""
+    first differing option (None: the same) as `labels` names it. Values are compared as JSON (tuples = lists)."""
     if not isinstance(recorded, dict):
         return "it carries no fingerprint (written by an older tritool, or not by tritool)"
     old, new = _flat(json.loads(json.dumps(recorded, default=str))), _flat(json.loads(json.dumps(wanted, default=str)))
@@ -92,7 +98,7 @@ def fingerprint_difference(recorded, wanted: dict, ignore: tuple[str, ...] = ())
             continue
         if key in ("inputs", "shared_inputs"):
             return f"its {_label(key)} changed since it was written"
-        label = _label(key, new.get("source_format"))
+        label = _label(key, labels)
         return (f"it was made with {label} {_shown(old.get(key)) if key in old else '(not recorded)'}, "
                 f"this run has {_shown(new.get(key)) if key in new else '(none)'}")
     return None
@@ -117,16 +123,16 @@ def remove_unit_files(out_dir: Path, record: dict, p: Path) -> None:
 
 
 def read_part(out_dir: Path, unit: str, verify: bool = True, fingerprint: dict | None = None,
-              overwrite: bool = False) -> dict | None:
+              overwrite: bool = False, labels: Labels | None = None) -> dict | None:
     """The completion record of a unit, or None if it is missing, unreadable or its shards no longer match:
     same size, and (verify) same sha256. A record marked `shards_fsynced` was written only after its shards
     were on disk (ShardWriter.close_then), so after a crash it exists only if they are complete: their
     sizes are checked, not their hashes (re-hashing cost ~0.9 s per GB already ingested on every resume).
 
     fingerprint: what this run would put in the record (inputs, format, every option that changes the
-    output; see ingest.unit_fingerprint). A record made differently is never reused: StaleOutput names
-    the option that differs, or with `overwrite` the record and its shards are deleted and None returned
-    (the unit is redone)."""
+    output; see jobs.ingest.unit_fingerprint). A record made differently is never reused: StaleOutput names
+    the option that differs (as `labels` names it), or with `overwrite` the record and its shards are
+    deleted and None returned (the unit is redone)."""
     p = part_path(out_dir, unit)
     if not p.exists():
         return None
@@ -134,7 +140,7 @@ def read_part(out_dir: Path, unit: str, verify: bool = True, fingerprint: dict |
     if rec is None:
         return None
     if fingerprint is not None:
-        difference = _record_difference(rec, fingerprint)
+        difference = _record_difference(rec, fingerprint, labels=labels)
         if difference is not None:
             if not overwrite:
                 raise _stale(p, difference)
@@ -153,14 +159,15 @@ def read_part(out_dir: Path, unit: str, verify: bool = True, fingerprint: dict |
     return rec
 
 
-def _record_difference(rec: dict, fingerprint: dict, ignore: tuple[str, ...] = ()) -> str | None:
+def _record_difference(rec: dict, fingerprint: dict, ignore: tuple[str, ...] = (),
+                       labels: Labels | None = None) -> str | None:
     """fingerprint_difference of a part record against this run's, worded as every refusal words it: a
     record made by another kind of run (other format, source or options) is "another run's output", one
     whose own source files changed says so."""
-    difference = fingerprint_difference(rec.get("fingerprint"), fingerprint, ignore=("inputs", *ignore))
+    difference = fingerprint_difference(rec.get("fingerprint"), fingerprint, ignore=("inputs", *ignore), labels=labels)
     if difference is not None:
         return f"this folder holds another run's output ({rec.get('unit')!r}: {difference})"
-    return fingerprint_difference(rec.get("fingerprint"), fingerprint, ignore=ignore)
+    return fingerprint_difference(rec.get("fingerprint"), fingerprint, ignore=ignore, labels=labels)
 
 
 def other_parts(out_dir: Path, units: set[str]) -> list[tuple[Path, dict]]:
@@ -178,10 +185,11 @@ def other_parts(out_dir: Path, units: set[str]) -> list[tuple[Path, dict]]:
     return found
 
 
-def check_other_parts(out_dir: Path, units: set[str], fingerprint: dict, overwrite: bool = False) -> int:
+def check_other_parts(out_dir: Path, units: set[str], fingerprint: dict, overwrite: bool = False,
+                      labels: Labels | None = None) -> int:
     """Part records in out_dir/parts of units other than `units` (this run's) must come from the same kind
     of run: same format, source and output options (their own inputs are not compared here: other units,
-    e.g. of another --part; see ingest.earlier_records). Raises StaleOutput naming the first difference, or
+    e.g. of another --part; see jobs.ingest.earlier_records). Raises StaleOutput naming the first difference, or
     with `overwrite` deletes those records and their shards; returns how many were deleted. Unreadable
     records are left alone."""
     removed = 0
@@ -189,7 +197,7 @@ def check_other_parts(out_dir: Path, units: set[str], fingerprint: dict, overwri
         if fingerprint_difference(rec.get("fingerprint"), fingerprint, ignore=("inputs",)) is None:
             continue
         if not overwrite:
-            raise _stale(p, _record_difference(rec, fingerprint))
+            raise _stale(p, _record_difference(rec, fingerprint, labels=labels))
         remove_unit_files(out_dir, rec, p)
         removed += 1
     return removed

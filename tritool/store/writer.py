@@ -1,7 +1,7 @@
 """Shard writing: size-limited Arrow IPC files under temp names, renamed when complete, hashed as they grow.
 
-`ShardWriter` writes one unit's rows (frames by default; token export passes its own schema and row
-function) into `<unit>-NNNNN.arrow`; each shard is fsynced by its writer's thread once renamed, without the
+`ShardWriter` writes one unit's rows (the caller's Arrow schema and row function: frames,
+`tritool.data.schema.FrameShardWriter`; tokens, export-tokens') into `<unit>-NNNNN.arrow`; each shard is fsynced by its writer's thread once renamed, without the
 unit waiting for it; `sync_files` fsyncs a run's shards and part records together (cheap by then) before
 the manifest is written. `sha256_file` is the one file hash every reader and writer uses.
 """
@@ -20,7 +20,6 @@ from typing import Callable
 import pyarrow as pa
 
 from tritool.atomic import atomic_path
-from tritool.data.schema import FRAME_SCHEMA, frame_to_row
 from tritool.errors import TritoolError
 
 DEFAULT_MAX_SHARD_BYTES = 512 * 1024 * 1024
@@ -88,7 +87,8 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
 class ShardWriter:
     """Writes one unit's rows into size-limited shards `<stem>-NNNNN.arrow` (temp name + rename).
 
-    Frames by default; token export passes its own schema and row function. Rows become record batches in
+    `schema` is the shards' Arrow schema, `to_row(item)` one row of it as a dict (item.scene names the row's
+    scene); tritool.data.schema.FrameShardWriter is the frame writer. Rows become record batches in
     the calling thread; one background thread writes them, keeps the shard's sha256 up to date (reading each
     batch back from the page cache), finishes the shard and, once it is renamed, fsyncs it while the caller
     goes on. Arrow's writes, hashlib and fsync run without the GIL, so the disk copy, the hash and the flush
@@ -96,8 +96,8 @@ class ShardWriter:
     more than `max_pending_bytes`, so memory stays bounded; its errors surface in the next write() or
     close()."""
 
-    def __init__(self, out_dir: Path, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES,
-                 schema: pa.Schema = FRAME_SCHEMA, to_row=frame_to_row, max_pending_bytes: int = 8 << 20):
+    def __init__(self, out_dir: Path, unit: str, max_bytes: int = DEFAULT_MAX_SHARD_BYTES, *,
+                 schema: pa.Schema, to_row: Callable[[object], dict], max_pending_bytes: int = 8 << 20):
         self.out_dir = Path(out_dir)
         self.schema = schema
         self._row_type = pa.struct(list(schema))

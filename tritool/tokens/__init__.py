@@ -1,6 +1,6 @@
 """Triplane tokens for downstream policies: budgets, patchify, export, and a PyTorch loader.
 
-`from tritool.tokens import TokenDataset, TriplaneTokenizer` (see tokens/dataset.py, tokens/patchify.py).
+`from tritool.tokens import TokenDataset, TriplaneTokenizer` (see tokens/reader.py, tokens/patchify.py).
 """
 
 from tritool.tokens.budget import token_budget
@@ -9,7 +9,7 @@ from tritool.tokens.patchify import TokenLayout, TriplaneTokenizer, patchify_tri
 
 def __getattr__(name):  # the dataset pulls in pyarrow readers; import on first use
     if name == "TokenDataset":
-        from tritool.tokens.dataset import TokenDataset
+        from tritool.tokens.reader import TokenDataset
 
         return TokenDataset
     raise AttributeError(name)

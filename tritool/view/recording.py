@@ -142,7 +142,7 @@ def select_frames(refs: list, spec: str | None, scene: str) -> list:
 def load_trajectories(tokens: Path, ds: ShardSet) -> tuple[dict, int]:
     """{(scene, frame_index): (xy (S, 2), valid (S,))} of a token export, and its past_steps. The export must
     come from these shards (its source manifest hash)."""
-    from tritool.tokens.dataset import TokenDataset
+    from tritool.tokens.reader import TokenDataset
 
     td = TokenDataset(tokens)
     m = td.manifest

@@ -1,54 +1,22 @@
-"""Units of resumable work and the one runner of them, for ingest (scenes, log files) and export-tokens (scenes).
+"""Units of resumable work and their local runner, for ingest (scenes, log files) and export-tokens (scenes).
 
 A unit is the piece of work that can be redone on its own; `--part K/N` takes every N-th one (select_part),
 so N machines share one output (merge-manifests joins ingest's). run_units skips the units whose part
 record says they are done (finished_units), runs the others in this process (pipelined) or in a pool of
-processes, and reports each; with --engine ray its twins in tritool/ray/runner.py place the same units on a
-Ray cluster. Every path runs the same function on a unit, run_unit(worker, shared, args) (in this process
-in two steps, so that the next unit is read while one finishes). unit_runner picks the engine for a command.
+processes, and reports each; with --engine ray its twins in tritool/jobs/ray_units.py place the same units
+on a Ray cluster. Every path runs the same function on a unit, run_unit(worker, shared, args) (in this
+process in two steps, so that the next unit is read while one finishes). tritool/jobs/runner.py picks the
+runner for a command (--engine local | ray); this module never imports the Ray one.
 """
 
 from __future__ import annotations
 
-import contextlib
-import functools
 import multiprocessing
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed, wait
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
+from tritool.data.sources import Unit
 from tritool.errors import TritoolError
-
-if TYPE_CHECKING:
-    from tritool.data.sources import Unit
-
-
-def check_engine(engine: str, cpus: float = 1.0, cpus_option: str = "--cpus-per-unit") -> None:
-    """--engine local | ray (Ray installed: tritool.ray.require_ray), refused before any output."""
-    if engine not in ("local", "ray"):
-        raise TritoolError(f"--engine must be local or ray, got {engine!r}")
-    if isinstance(cpus, bool) or not isinstance(cpus, (int, float)) or not cpus > 0:
-        raise TritoolError(f"{cpus_option} must be a positive number of CPUs, got {cpus!r}")
-    if engine == "ray":
-        from tritool.ray import require_ray
-
-        require_ray()
-
-
-@contextlib.contextmanager
-def unit_runner(engine: str, ray_address: str | None = None, **ray_options):
-    """The runner of a command's units, called the same way whatever the engine:
-    `runner(units, finished, worker, worker_args, workers, progress, shared=..., start_method=...)`.
-    engine "local": run_units. "ray": inside a Ray session for the command (--ray-address), its Ray twin in
-    tritool.ray.runner running the same unit function: one task per unit (run_units_as_tasks; ray_options
-    e.g. num_cpus), or, given `load` in ray_options, a pool of `workers` actors that each load once
-    (run_units_on_actors: load, load_args, num_gpus)."""
-    if engine == "local":
-        yield run_units
-        return
-    from tritool.ray.runner import ray_session, run_units_as_tasks, run_units_on_actors
-
-    with ray_session(ray_address):
-        yield functools.partial(run_units_on_actors if "load" in ray_options else run_units_as_tasks, **ray_options)
 
 
 def parse_part(text: str) -> tuple[int, int]:
@@ -86,7 +54,7 @@ def _call_with_shared(worker: Callable, args):
 
 def run_unit(worker: Callable, shared, args) -> dict:
     """One unit to its finished part record: what a pool process of run_units, a Ray task and a Ray actor
-    (tritool.ray.runner) run on each unit, and, pipelined, what run_units runs in this process."""
+    (tritool.jobs.ray_units) run on each unit, and, pipelined, what run_units runs in this process."""
     return _resolved(worker(shared, args))
 
 

@@ -1,10 +1,10 @@
-"""The ingest engine: a Source's units -> shards + part records -> manifest (written last).
+"""The ingest job: a Source's units -> frame shards + part records -> manifest (written last).
 
 Resumable (finished units are skipped), parallel over units (--workers), partitionable (--part K/N
 takes every N-th unit, so N machines share one dataset; `merge_manifests` joins them), or spread over a Ray
-cluster (--engine ray: each unit a Ray task running the same `run_unit`, tritool/ray/runner.py). The
-resumable-output machinery (shard writer, part records, output folder, units and their runner) is
-`tritool.store`'s; what is left here is what ingest alone does with frames.
+cluster (--engine ray: each unit a Ray task running the same `run_unit`, tritool/jobs/ray_units.py). The
+resumable-output machinery (shard writer, part records, output folder) is `tritool.store`'s, the units and
+their runners `tritool.jobs.units` / `runner`'s; what is left here is what ingest alone does with frames.
 
 A rerun reuses a unit only if its part record's fingerprint (unit_fingerprint: the unit's source files'
 sizes and modification times, the source's format, path and options, every ingest option that changes
@@ -28,7 +28,7 @@ from typing import Callable
 from tritool.atomic import lock_folder
 from tritool.data.frame import Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
-from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION
+from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION, FrameShardWriter
 from tritool.data.shards import (
     MANIFEST,
     ShardSet,
@@ -38,9 +38,12 @@ from tritool.data.shards import (
     rig_summary,
     write_manifest,
 )
-from tritool.data.sources import BadRecord, Source, Unit
+from tritool.data.sources import BadRecord, Source, Unit, option_label
 from tritool.data.validate import frame_problems
 from tritool.errors import TritoolError, printable, require_utf8
+from tritool.jobs.ray_units import require_absolute
+from tritool.jobs.runner import check_engine, unit_runner
+from tritool.jobs.units import select_part
 from tritool.store.folder import clear_stale_tmp, output_folder
 from tritool.store.parts import (
     StaleOutput,
@@ -52,8 +55,7 @@ from tritool.store.parts import (
     remove_unit_files,
     write_part,
 )
-from tritool.store.units import check_engine, select_part, unit_runner
-from tritool.store.writer import DEFAULT_MAX_SHARD_BYTES, ShardWriter, cannot_write, sync_files
+from tritool.store.writer import DEFAULT_MAX_SHARD_BYTES, cannot_write, sync_files
 
 
 @dataclass
@@ -100,6 +102,14 @@ def run_fingerprint(source: Source, opts: IngestOptions) -> dict:
         "max_image_pixels": int(opts.max_image_pixels),
         "shared_inputs": files_digest(source, source.shared_input_files()),
     }
+
+
+def fingerprint_labels(source: Source):
+    """How a refusal names a fingerprint entry of this source's runs: a source option by its flag
+    (data.sources.option_label); the rest as tritool.store.parts names them."""
+    def label(key: str) -> str | None:
+        return option_label(source.format, key[len("options."):]) if key.startswith("options.") else None
+    return label
 
 
 def inputs_digest(source: Source, unit: Unit) -> str:
@@ -152,7 +162,7 @@ def ingest_unit_behind(source: Source, unit: Unit, out_dir: Path, skip_bad: bool
     wait is hidden behind the next units (one process), not in pool workers, which return finished
     records (MCAP benchmark, 2 workers: 540 -> 430-495 MB/s with it)."""
     source.max_image_pixels = max_image_pixels  # bounds what an adapter decodes itself (video frames)
-    writer = ShardWriter(out_dir, unit.id, max_shard_bytes)
+    writer = FrameShardWriter(out_dir, unit.id, max_shard_bytes)
     scenes: dict[str, dict] = {}
     skipped: list[dict] = []
     rig = None
@@ -240,21 +250,20 @@ def ingest(
             require_utf8(name, f"name '{printable(name)}'", u.files[0] if u.files else source.path)
     mine = select_part(units, opts.part)
     if opts.engine == "ray":
-        from tritool.ray.runner import require_absolute
-
         require_absolute(opts.ray_address, SOURCE=source.path, **{"--out": out_dir})
     run = run_fingerprint(source, opts)
+    labels = fingerprint_labels(source)
     with unit_runner(opts.engine, opts.ray_address, num_cpus=opts.cpus_per_unit) as runner, \
             output_folder(out_dir, MANIFEST, FORMAT_NAME):
         # Finished units keep their part records if this fails (a rerun resumes); nothing else is left.
-        check_other_parts(out_dir, {u.id for u in mine}, run, opts.overwrite)
+        check_other_parts(out_dir, {u.id for u in mine}, run, opts.overwrite, labels=labels)
         earlier = earlier_records(source, out_dir, units, {u.id for u in mine}, run, opts.overwrite)
         check_val_scenes(opts.val_scenes, mine, earlier, source.path)
         fingerprints = {u.id: unit_fingerprint(source, u, opts, run) for u in mine}
         # A Ray task fsyncs its own shards before its part record, as one local process does: on a shared
         # file system the driver's fsync would not flush another node's writes.
         records = runner(mine, lambda u: read_part(out_dir, u.id, fingerprint=fingerprints[u.id],
-                                                   overwrite=opts.overwrite),
+                                                   overwrite=opts.overwrite, labels=labels),
                          _ingest_unit_worker,
                          lambda u: (u, out_dir, opts.skip_bad, opts.max_shard_bytes,
                                     opts.workers <= 1 or opts.engine == "ray", fingerprints[u.id],
@@ -294,7 +303,8 @@ def earlier_records(source: Source, out_dir: Path, units: list[Unit], mine: set[
                               "not select, and its record names no source files (written by an older tritool), so "
                               "it cannot be checked for the manifest; rerun selecting it, use another --out, or pass "
                               "--overwrite to delete it", p)
-        difference = fingerprint_difference(rec.get("fingerprint"), {**run, "inputs": inputs})
+        difference = fingerprint_difference(rec.get("fingerprint"), {**run, "inputs": inputs},
+                                            labels=fingerprint_labels(source))
         if difference is not None:  # its inputs: check_other_parts refused any other difference
             if overwrite:
                 remove_unit_files(out_dir, rec, p)

@@ -16,12 +16,11 @@ import numpy as np
 import pyarrow as pa
 import torch
 
+from tritool.data.shards import RowRef, read_manifest, shard_file_problem, unique_rows
 from tritool.errors import TritoolError
 from tritool.model.triplane import PLANES
-
-MANIFEST = "tokens_manifest.json"
-SCHEMA_FILE = Path(__file__).with_name("tokens_manifest.schema.json")  # = schemas/tokens_manifest.schema.json (tested)
-
+from tritool.tokens.patchify import TokenLayout
+from tritool.tokens.schema import SCHEMA_FILE, TOKENS_FORMAT, TOKENS_MANIFEST, TOKENS_VERSION, token_schema
 
 class TokenDataset(torch.utils.data.Dataset):
     """Token shards of one export-tokens folder. The manifest is untrusted and checked as frame manifests are
@@ -31,12 +30,8 @@ class TokenDataset(torch.utils.data.Dataset):
     may appear twice. Problems are one TritoolError naming the file."""
 
     def __init__(self, root: str | Path, scenes: list[str] | None = None, verify: bool = True):
-        from tritool.data.shards import RowRef, read_manifest, unique_rows
-        from tritool.tokens.export import TOKENS_FORMAT, TOKENS_VERSION, token_schema
-        from tritool.tokens.patchify import TokenLayout
-
         self.root = Path(root)
-        p = self.root / MANIFEST
+        p = self.root / TOKENS_MANIFEST
         if not p.exists():
             raise TritoolError("no tokens_manifest.json (not a token export, or export did not finish)", self.root)
         self.manifest = read_manifest(p, TOKENS_FORMAT, TOKENS_VERSION, SCHEMA_FILE, kind="token shard")
@@ -68,8 +63,6 @@ class TokenDataset(torch.utils.data.Dataset):
         self.refs = [(r.shard, r.batch) for r in rows if scenes is None or r.scene in scenes]
 
     def _reader(self, i: int):
-        from tritool.data.shards import shard_file_problem
-
         if i not in self._readers:
             entry = self.manifest["shards"][i]
             path = self.root / entry["file"]

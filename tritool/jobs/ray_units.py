@@ -2,7 +2,7 @@
 
 Not a second code path: the driver does what a local run does (checks, fingerprints, the folder lock,
 `finished` skips done units, the manifest last) and each Ray task or actor call runs the local runner's own
-unit function, tritool.store.units.run_unit(worker, shared, args), which writes the unit's shards (temp
+unit function, tritool.jobs.units.run_unit(worker, shared, args), which writes the unit's shards (temp
 name + rename) and then its part record into the shared output folder.
 
 Ray runs a task at least once: a task whose worker dies (killed, out of memory, node lost) is run again
@@ -21,6 +21,7 @@ import os
 from typing import Callable, Iterator
 
 from tritool.errors import TritoolError
+from tritool.jobs.units import finished_units, run_unit
 from tritool.ray import require_ray
 
 DEFAULT_MAX_RETRIES = 3  # Ray's own default for tasks; also the actors' restarts and task retries
@@ -80,8 +81,6 @@ def _shared(ref_box: list):
 
 
 def _unit_task(worker: Callable, ref_box: list, args):
-    from tritool.store.units import run_unit
-
     return run_unit(worker, _shared(ref_box), args)
 
 
@@ -93,9 +92,7 @@ class UnitActor:
         self.loaded = load(*load_args)
 
     def run(self, worker: Callable, args):
-        from tritool.store.units import run_unit
-
-        return run_unit(worker, self.loaded, args)
+            return run_unit(worker, self.loaded, args)
 
 
 def unit_error(unit_id: str, e: Exception) -> TritoolError:
@@ -148,11 +145,9 @@ def run_units_as_tasks(units: list, finished: Callable, worker: Callable, worker
                        progress: Callable[[str, int, int], None] | None = None, shared=None,
                        start_method: str | None = None, *, num_cpus: float = 1,
                        max_retries: int = DEFAULT_MAX_RETRIES) -> dict[str, dict]:
-    """run_units (tritool.store.units) with each unfinished unit a Ray task of `num_cpus` CPUs (Ray places
+    """run_units (tritool.jobs.units) with each unfinished unit a Ray task of `num_cpus` CPUs (Ray places
     them; `workers` and `start_method` are the local pool's and unused). `shared` is put in Ray's object
     store once and deserialized once per worker process."""
-    from tritool.store.units import finished_units
-
     ray = require_ray()
     records, todo = finished_units(units, finished, progress)
     if not todo:
@@ -180,8 +175,6 @@ def run_units_on_actors(units: list, finished: Callable, worker: Callable, worke
     `shared` and `start_method` are unused). A killed actor is restarted (its constructor runs again) and
     its unit retried, up to `max_restarts` times. The actors are ended when the run is (idle actors keep
     their CPUs, which starves any Ray Data pipeline after them: ray-project/ray#44687)."""
-    from tritool.store.units import finished_units
-
     ray = require_ray()
     if num_gpus > 0:
         have = ray.cluster_resources().get("GPU", 0)

@@ -21,20 +21,20 @@ from tritool.atomic import write_json_atomic
 from tritool.data.dataset import frame_loader, resolve_cameras
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.data.shards import ShardSet, manifest_hash
+from tritool.data.sources.base import Unit
+from tritool.engine.checkpoint import load_run
 from tritool.errors import TritoolError
+from tritool.jobs.runner import check_engine, unit_runner
+from tritool.jobs.units import select_part
 from tritool.model.triplane import PLANES
 from tritool.store.folder import clear_stale_tmp, writes_output_folder
 from tritool.store.parts import check_other_parts, other_parts, part_path, read_part, write_part
-from tritool.store.units import check_engine, select_part, unit_runner
 from tritool.store.writer import ShardWriter, sha256_file
 from tritool.tokens.encode import encode_frames, token_arrays
 from tritool.tokens.patchify import TokenLayout
+from tritool.tokens.schema import TOKENS_FORMAT, TOKENS_MANIFEST, TOKENS_VERSION, token_schema
 from tritool.tokens.trajectory import (DEFAULT_DT_NS, INTERPOLATION, TOLERANCE_RULE, default_tolerance_ns,
                                        frame_rate_hz, sample_trajectory)
-
-TOKENS_FORMAT = "tritool-tokens"
-TOKENS_VERSION = 1
-TOKENS_MANIFEST = "tokens_manifest.json"
 
 
 @dataclass
@@ -90,30 +90,6 @@ def export_fingerprint(opts: ExportOptions, cams: list[str], traj: TrajectorySpe
     fp.update(format=f"{TOKENS_FORMAT}/{TOKENS_VERSION}", cams=list(cams), trajectory=asdict(traj),
               checkpoint_sha256=checkpoint_sha256, source_manifest_sha256=source_manifest_sha256)
     return fp
-
-
-def token_schema(layout: TokenLayout, mode: str, dtype: str, steps: int) -> pa.Schema:
-    value = pa.float16() if dtype == "float16" else pa.float32()
-    fields = [
-        pa.field("scene", pa.string(), nullable=False),
-        pa.field("frame_index", pa.int32(), nullable=False),
-        pa.field("timestamp_ns", pa.int64(), nullable=False),
-        pa.field("T_world_ego", pa.list_(pa.float64(), 16), nullable=False),
-        pa.field("cameras", pa.list_(pa.string()), nullable=False),
-    ]
-    counts = layout.counts()
-    for p in PLANES:
-        if mode == "continuous":
-            fields.append(pa.field(f"tokens_{p}", pa.list_(value, counts[p] * layout.feature_dim(p)), nullable=False))
-        else:
-            _, _, _, pi, pj = layout.plane(p)
-            fields.append(pa.field(f"codes_{p}", pa.list_(pa.int32(), counts[p] * pi * pj), nullable=False))
-    fields += [
-        pa.field("traj_xy", pa.list_(pa.float64(), 2 * steps), nullable=False),
-        pa.field("traj_yaw", pa.list_(pa.float64(), steps), nullable=False),
-        pa.field("traj_valid", pa.list_(pa.bool_(), steps), nullable=False),
-    ]
-    return pa.schema(fields, metadata={"format": TOKENS_FORMAT, "format_version": str(TOKENS_VERSION)})
 
 
 @dataclass
@@ -245,8 +221,6 @@ def _actor_model(checkpoint: str, checkpoint_sha256: str, threads: int):
     """An export actor's (model, cfg), loaded once per actor from the checkpoint file (weights_only, as
     load_run always loads), with torch's thread count pinned to the local run's: the token bytes depend on
     it. The file must still be the one the driver fingerprinted."""
-    from tritool.engine.checkpoint import load_run
-
     torch.set_num_threads(threads)
     if sha256_file(Path(checkpoint)) != checkpoint_sha256:
         raise TritoolError("checkpoint changed since this export started (its sha256 differs)", checkpoint)
@@ -257,9 +231,6 @@ def _actor_model(checkpoint: str, checkpoint_sha256: str, threads: int):
 @writes_output_folder("out_dir", TOKENS_MANIFEST, TOKENS_FORMAT)  # checked, locked, stale temp files removed
 def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
                   progress: Callable[[str, int, int], None] | None = None) -> dict:
-    from tritool.data.sources.base import Unit
-    from tritool.engine.checkpoint import load_run
-
     run = load_run(run_dir, "cpu")
     model, cfg, ckpt = run.model, run.cfg, run.path
     layout = TokenLayout(model.grid_spec.shape, tuple(opts.patch), opts.halfplane, cfg.model.feat_dim)
