@@ -22,7 +22,7 @@ from typing import Callable, Iterator
 
 from tritool.errors import TritoolError
 from tritool.jobs.units import finished_units, run_unit
-from tritool.ray import require_ray
+from tritool.ray.extra import require_ray
 
 DEFAULT_MAX_RETRIES = 3  # Ray's own default for tasks; also the actors' restarts and task retries
 

@@ -12,13 +12,13 @@ from tritool.jobs.units import run_units
 
 
 def check_engine(engine: str, cpus: float = 1.0, cpus_option: str = "--cpus-per-unit") -> None:
-    """--engine local | ray (Ray installed: tritool.ray.require_ray), refused before any output."""
+    """--engine local | ray (Ray installed: tritool.ray.extra.require_ray), refused before any output."""
     if engine not in ("local", "ray"):
         raise TritoolError(f"--engine must be local or ray, got {engine!r}")
     if isinstance(cpus, bool) or not isinstance(cpus, (int, float)) or not cpus > 0:
         raise TritoolError(f"{cpus_option} must be a positive number of CPUs, got {cpus!r}")
     if engine == "ray":
-        from tritool.ray import require_ray
+        from tritool.ray.extra import require_ray
 
         require_ray()
 

@@ -31,6 +31,7 @@ import pyarrow as pa
 
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.errors import TritoolError
+from tritool.ray.extra import require_ray
 
 # A block is what Ray moves between tasks: Ray Data's own default target is 128 MiB; an image column over
 # 2 GiB in one block overflows Arrow's 32-bit binary offsets (ray-project/ray#48042).
@@ -83,8 +84,6 @@ def _shard_tables(root: str, entry: dict, schema: pa.Schema, kind: str, verify: 
 def _dataset(root: Path, entries: list[tuple[dict, frozenset | None, int | None]], schema: pa.Schema, kind: str,
              verify: bool, columns: list[str] | None, block_bytes: int):
     """A Ray Dataset of the shards `entries` ((manifest entry, scenes to keep or None for all, rows or None))."""
-    from tritool.ray import require_ray
-
     ray = require_ray("reading shards as a Ray Dataset")
     from ray.data.block import BlockMetadata
     from ray.data.datasource import Datasource, ReadTask
