@@ -3,7 +3,7 @@
     python benchmarks/budget_replan.py [--budget-s 600] [--steps 2400] [--warmup 50] [--window 50] [--out r.json]
 
 Step times come from named scenarios (below), not from a model: each step's duration is fed to the same
-`TimeBudget` fit uses (tritool/engine/budget.py: propose / accept after every step, the hard stop at the
+`TimeBudget` fit uses (tritool/engine/time_budget.py: propose / accept after every step, the hard stop at the
 budget), so this measures the planning rule, in milliseconds. For each scenario: the steps run, the planned
 total at the end, whether the cosine finished (progress 1 at the last step) or the hard stop cut it, the
 elapsed budget, the number of plans, and the baseline: the rule before issue 22 (one plan at the warm-up,
@@ -20,8 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tritool.engine import budget as budget_mod  # noqa: E402
-from tritool.engine.budget import TimeBudget, budget_plan_step  # noqa: E402
+from tritool.engine import time_budget as budget_mod  # noqa: E402
+from tritool.engine.time_budget import TimeBudget, budget_plan_step  # noqa: E402
 
 
 def scenarios(seed: int) -> dict:

@@ -62,7 +62,7 @@ def main(argv=None) -> dict:
     # export throughput on the bundled sample scene, untrained weights (speed does not depend on them)
     from tritool.data.dataset import load_view
     from tritool.jobs.ingest import IngestOptions, ingest
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.data.sources import open_source
     from tritool.engine.config import get_fit_preset
     from tritool.engine.train import save_checkpoint

@@ -130,7 +130,7 @@ def replicate_real(real: Path, work: Path, n_scenes: int, n_frames: int) -> Path
     """The frames of a real nuScenes-layout sample, repeated into n_scenes scenes of n_frames frames 0.5 s
     apart (same image bytes: decode and resize cost is what the loader pays on real-size JPEGs)."""
     from tritool.jobs.ingest import IngestOptions, ingest
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.data.sources import open_source
     from tritool.synthetic.nuscenes_writer import write_nuscenes
 

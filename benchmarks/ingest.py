@@ -128,7 +128,7 @@ def build_sources(tmp: Path, copies: int, real: Path | None = None, frames_per_s
     re-encoded (`_distinct`). frames_per_scene > 1 groups the copies of a scene into scenes (= units: one
     MCAP file each) of that many frames, 0.5 s apart, as real logs hold tens of frames per scene; 1 keeps
     each copy its own scene (per-unit costs count the most)."""
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
     from tritool.synthetic.nuscenes_writer import write_nuscenes

@@ -41,7 +41,7 @@ def _median(fn, repeats: int) -> float:
 
 
 def main(argv=None) -> dict:
-    from tritool.data import shards as shards_mod
+    from tritool.data import frame_shards as shards_mod
     from tritool.data.images import decode_rgb
     from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source

@@ -23,7 +23,7 @@ import ray  # noqa: E402
 
 import tritool.ray  # noqa: E402
 from tritool.data.dataset import parse_hw, resolve_cameras  # noqa: E402
-from tritool.data.shards import ShardSet  # noqa: E402
+from tritool.data.frame_shards import ShardSet  # noqa: E402
 
 
 def main(argv=None) -> None:

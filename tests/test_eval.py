@@ -148,7 +148,7 @@ class _ListSource(FakeSource):
 
 
 def test_previous_frame_refs_follow_the_log_across_a_split(tmp_path):
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.engine.evaluate import previous_frame_refs
 
     t0 = 1_700_000_000_000_000_000

@@ -10,8 +10,8 @@ from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import tiny_fit_config
 from tritool.data.dataset import FrameDataset
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.engine import budget as budget_mod
-from tritool.engine.budget import Plan, TimeBudget
+from tritool.engine import time_budget as budget_mod
+from tritool.engine.time_budget import Plan, TimeBudget
 from tritool.engine.train import budget_plan_step, fit, lr_at, planned_steps
 
 

@@ -15,13 +15,13 @@ from tritool.errors import TritoolError
 from tritool.geometry.footprint import rectangle_corners, rectangles_overlap
 from tritool.policy import variants as registry
 from tritool.policy.decoder import Decoder, DecoderSize
-from tritool.policy.evaluate import anchor_metrics
+from tritool.policy.anchor_scores import anchor_metrics
 from tritool.policy.metrics import displacement_errors, headings, swept_collisions
 from tritool.policy.model import NoSensor, PatchSensor, Policy, past_features
 from tritool.policy.references import constant_velocity, nearest_past, nearest_past_per_group
 from tritool.policy.samples import Samples
 from tritool.policy.stats import paired_bootstrap, scene_bootstrap
-from tritool.policy.train import PolicyConfig, predict, train_policy
+from tritool.policy.training import PolicyConfig, predict, train_policy
 from tritool.policy.trajectory_tokens import TrajectoryTokenizer, speed_at_t0
 
 EGO = (3.7, 1.0, 1.9)  # front, rear, width

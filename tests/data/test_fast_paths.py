@@ -114,7 +114,7 @@ def test_nuscenes_frames_do_not_share_calibration_arrays(repo_root):
 
 
 def test_everything_fsynced_before_the_manifest(tmp_path, monkeypatch):
-    import tritool.data.shards as shards
+    import tritool.data.frame_shards as shards
     import tritool.store.writer as writer
 
     events = []
@@ -161,7 +161,7 @@ def test_frame_with_another_camera_set_is_refused_or_skipped(tmp_path):
     the rig's order (front first)."""
     import pytest
 
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.errors import TritoolError
 
     class OddFrames(FakeSource):

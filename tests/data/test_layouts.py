@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.synthetic.generate import LAYOUT_COPY_SCENE, SAMPLE_FRAMES, WAYMO_IDS
 from tritool.data.sources.waymo.v1 import CAMERA_NAMES as WAYMO_NAMES

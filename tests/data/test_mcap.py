@@ -9,7 +9,7 @@ import pytest
 from tests.data.io_frames import CAMS, assert_same_frames, make_frames
 from tritool.data.frame import Frame
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
 from tritool.data.sources.mcap.source import McapOptions, McapSource, camera_names_for, pair_calibrations, raw_to_rgb8

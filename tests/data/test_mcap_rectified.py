@@ -9,7 +9,7 @@ import pytest
 from tests.data.io_frames import CAMS, make_frames
 from tritool.data.frame import Frame
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
 from tritool.data.sources.mcap.camera import topic_kind

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from tests.data.io_frames import Rz, make_frames
 from tritool.cli.app import app
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.mcap.tf import choose_vehicle_frame
 from tritool.data.sources.mcap.tf_tree import TfTree

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from typer.testing import CliRunner
 
 from tritool.cli.app import app
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.geometry import se3
 

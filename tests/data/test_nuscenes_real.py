@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from tritool.cli.app import app
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.errors import TritoolError
 from tritool.geometry import camera, se3

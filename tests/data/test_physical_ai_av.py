@@ -17,7 +17,7 @@ from tests.engine_fixtures import TINY
 from tritool.cli.app import app
 from tritool.data.images import decode_rgb
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.physical_ai_av.source import frame_times, nearest_frames
 from tritool.data.video import VideoFrames

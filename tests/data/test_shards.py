@@ -11,7 +11,7 @@ from tritool.cli.app import app
 from tritool.jobs.ingest import IngestOptions, ingest, merge_manifests
 from tritool.data.schema import FRAME_SCHEMA, schema_as_json
 from tritool.data.schema import frame_to_row, row_to_frame
-from tritool.data.shards import ShardSet, assign_splits
+from tritool.data.frame_shards import ShardSet, assign_splits
 from tritool.data.schema import FrameShardWriter
 from tritool.data.sources import open_source
 from tritool.errors import TritoolError
@@ -139,7 +139,7 @@ def test_inspect_missing_manifest(tmp_path):
 
 
 def test_facing_bins():
-    from tritool.data.shards import facing
+    from tritool.data.frame_shards import facing
 
     assert [facing(np.array([np.cos(np.radians(a)), np.sin(np.radians(a)), 0])) for a in (0, 55, 79, 89.2, -90.1, 101, 180)] \
         == ["front", "front", "front", "side", "side", "rear", "rear"]

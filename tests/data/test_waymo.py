@@ -11,7 +11,7 @@ import pytest
 from tests.data.io_frames import assert_same_frames, make_frames
 from tritool.data.frame import Frame
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
 from tritool.data.sources.waymo.tfrecord import crc32c, crc32c_py, encode_record, iter_records, masked_crc32c, scan_records

@@ -16,7 +16,7 @@ from tests.ray.test_ray_ingest import folder
 from tritool.cli.app import app
 from tritool.data.dataset import FrameDataset
 from tritool.data.schema import FRAME_SCHEMA
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.errors import TritoolError
 from tritool.tokens import TokenDataset
 

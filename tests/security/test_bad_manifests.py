@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource
 from tritool.cli.app import app
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.errors import TritoolError
 
 runner = CliRunner()
@@ -60,7 +60,7 @@ def test_manifest_that_is_not_an_object_is_one_line(shards, text, message):
 
 
 def test_packaged_schema_is_the_committed_one(repo_root):
-    from tritool.data.shards import MANIFEST_SCHEMA_FILE
+    from tritool.data.frame_shards import MANIFEST_SCHEMA_FILE
 
     assert MANIFEST_SCHEMA_FILE.read_bytes() == (repo_root / "schemas" / "manifest.schema.json").read_bytes()
 

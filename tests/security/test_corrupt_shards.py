@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from tests.engine_fixtures import TINY
 from tritool.cli.app import app
-from tritool.data import shards as shards_mod
-from tritool.data.shards import ShardSet
+from tritool.data import frame_shards as shards_mod
+from tritool.data.frame_shards import ShardSet
 from tritool.errors import TritoolError
 
 runner = CliRunner()

@@ -13,7 +13,7 @@ from tests.data.fixtures import FakeSource, make_frame
 from tritool.atomic import remove_stale_tmp, tmp_name
 from tritool.cli.app import app
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.schema import FrameShardWriter
 from tritool.errors import TritoolError
 

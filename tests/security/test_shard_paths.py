@@ -11,7 +11,7 @@ import pytest
 
 from tests.data.fixtures import FakeSource
 from tritool.jobs.ingest import IngestOptions, ingest, merge_manifests
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.errors import TritoolError
 
 

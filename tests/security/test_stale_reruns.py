@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from tests.data.fixtures import FakeSource
 from tritool.cli.app import app
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.store.parts import read_part
 from tritool.errors import TritoolError
 

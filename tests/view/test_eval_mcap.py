@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from tests.view.conftest import CAMS, COLOURS, EVAL_HW, FRAMES, H, W
 from tritool.cli.app import app
 from tritool.data.dataset import frame_inputs
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.geometry.camera import resize_intrinsics
 from tritool.geometry.se3 import T_from_quat_xyzw, invert_T
 

@@ -14,7 +14,7 @@ from tests.view.conftest import CAMS, COLOURS, DEPTH_M, EVAL_HW, FRAMES, H, W, K
 from tests.view.rrd import blob, mat3, read_rrd, vec
 from tritool.cli.app import app
 from tritool.data.dataset import frame_inputs, load_views
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.engine.checkpoint import load_run
 from tritool.geometry.grid import cell_boundaries_ego
 from tritool.geometry.se3 import invert_T

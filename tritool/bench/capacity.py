@@ -149,7 +149,7 @@ def _render_autodecoded(res, items, hws, train_hw) -> dict:
 
 def _fit_autoencoder(cfg: CapacityConfig, fit_cfg, fit_val: list[str], train: list[str], log) -> tuple[Path, dict]:
     """Train (or reuse, or resume) the ladder's autoencoder in WORK/ae-<hash>; returns (run dir, cost)."""
-    from tritool.data.shards import manifest_hash
+    from tritool.data.frame_shards import manifest_hash
     from tritool.engine.checkpoint import FINAL, checkpoints
     from tritool.engine.config import fit_config_to_dict
     from tritool.engine.train import fit
@@ -242,7 +242,7 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
     """The ladder; returns (result for capacity.json, pictures for write_outputs)."""
     from tritool.bench.harness import machine
     from tritool.data.dataset import resolve_cameras, size_key
-    from tritool.data.shards import ShardSet, manifest_hash
+    from tritool.data.frame_shards import ShardSet, manifest_hash
     from tritool.engine.checkpoint import load_run
     from tritool.engine.config import fit_config_to_dict, get_fit_preset, override_fit
     from tritool.engine.evaluate import (PREVIOUS_FRAME_RULE, PreviousViews, check_score_sizes, equal_budget_baseline,

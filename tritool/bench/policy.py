@@ -13,7 +13,7 @@ are scored and never trained on (autoencoder nor policy), the `val` scenes befor
 step (lowest teacher-forced loss, checked every eval_every steps) and are not trained on either; the
 autoencoder and the policies train on the rest.
 
-Scored per held-out anchor (tritool.policy.evaluate): greedy ADE/FDE at 1/3/5 s, minADE_K / minFDE_K of K
+Scored per held-out anchor (tritool.policy.anchor_scores): greedy ADE/FDE at 1/3/5 s, minADE_K / minFDE_K of K
 samples, the collision of the greedy trajectory's swept ego footprint with the scenario's lead car or barrier,
 and the teacher-forced NLL per trajectory token. Uncertainty: scene-level bootstrap over the held-out scenes
 (seeds averaged per anchor first), and paired differences against past-only, patch-160, the variant an
@@ -38,8 +38,8 @@ import torch
 
 from tritool.bench.harness import machine, time_median
 from tritool.errors import TritoolError
-from tritool.policy.evaluate import HORIZONS_S, anchor_metrics, group_summary, paired_summary
-from tritool.policy.train import PolicyConfig
+from tritool.policy.anchor_scores import HORIZONS_S, anchor_metrics, group_summary, paired_summary
+from tritool.policy.training import PolicyConfig
 from tritool.policy.variants import default_variants, get_variant, sensor_tokens
 
 HEADLINE = ("ade@1s", "ade@3s", "ade@5s", "fde@5s", "minade@5s", "collision", "nll")
@@ -172,7 +172,7 @@ def _policy_job(job) -> dict:
     """Train and score one (variant, seed) policy on the cached anchors (runs in a worker process)."""
     from tritool.synthetic.scenarios import EGO_FOOTPRINT
     from tritool.policy.samples import Samples
-    from tritool.policy.train import predict, train_policy
+    from tritool.policy.training import predict, train_policy
     from tritool.policy.variants import build_policy
 
     anchors_path, splits, traj_tokens, cfg_dict, name, seed, keep_state = job
@@ -219,7 +219,7 @@ def time_variants(models: dict, doc: dict, samples, cfg: PolicyBenchConfig) -> d
     + pooling for patches) + the sensor path up to the decoder (input layer, mixer); prefill = the decoder over
     sensor + past tokens. Medians of cfg.timing_repeats."""
     from tritool.data.dataset import frame_loader
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.engine.checkpoint import load_model
     from tritool.policy.decoder import SIZES, Decoder
     from tritool.policy.variants import sensor_inputs

@@ -52,7 +52,7 @@ def ensure_planning_data(work: Path, pcfg, workers: int | None, log: Callable[[s
 
 def ensure_shards(data_dir: Path, shards: Path, not_trained: list[str], log) -> Path:
     from tritool.jobs.ingest import IngestOptions, ingest
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.data.sources import open_source
 
     if (shards / "manifest.json").is_file():
@@ -97,7 +97,7 @@ def encode_anchors(ckpt: Path, shards: Path, scenes: list[dict], out: Path, log,
     cached in `out` (torch.save of tensors, lists and numbers; read back with weights_only=True)."""
     from tritool.atomic import atomic_path
     from tritool.data.dataset import frame_loader
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.store.writer import sha256_file
     from tritool.synthetic.planning import anchor_trajectory
     from tritool.engine.checkpoint import load_model

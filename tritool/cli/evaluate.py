@@ -40,7 +40,7 @@ def eval_cmd(
 ):
     """PSNR/SSIM(/LPIPS) per camera set, resolution and camera on held-out frames, with baselines."""
     from tritool.data.dataset import parse_hw
-    from tritool.data.shards import verifying_shards
+    from tritool.data.frame_shards import verifying_shards
     from tritool.engine.evaluate import EvalRequest, check_output_dir, eval_output_dir, eval_output_folder, evaluate
     from tritool.metrics.report import per_camera_table, summary_table, write_outputs, write_report
     from tritool.view import check_output_file

@@ -43,7 +43,7 @@ def fit_cmd(
     import json
 
     from tritool.engine.config import get_fit_preset, override_fit
-    from tritool.data.shards import verifying_shards
+    from tritool.data.frame_shards import verifying_shards
     from tritool.engine.train import FitInterrupted, check_new_run, fit
     from tritool.errors import TritoolError
 

@@ -18,7 +18,7 @@ def inspect_cmd(
 ):
     """Summarise a shards directory: scenes, frames, cameras, time span; optionally validate every row."""
     from tritool.data import inspect as lib
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
 
     with user_errors():
         ds = ShardSet(shards)

@@ -39,7 +39,7 @@ def view_cmd(
     """Write a Rerun recording of the rig, images and depth on the frames' timeline (with --run: reconstructions
     and the triplane in 3D; with --tokens: trajectories), and optionally open it."""
     from tritool.data.dataset import parse_hw
-    from tritool.data.shards import verifying_shards
+    from tritool.data.frame_shards import verifying_shards
     from tritool.errors import TritoolError
     from tritool.view import check_output_file
     from tritool.view.recording import ViewRequest, write_recording

@@ -27,7 +27,7 @@ import torch
 
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS, decode_depth, decode_rgb, jpeg_reduction
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.errors import TritoolError
 from tritool.geometry.camera import (FTHETA_COEFFS, ftheta_project, pixel_grid, resize_intrinsics,
                                      scale_intrinsics)

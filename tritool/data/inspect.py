@@ -7,7 +7,7 @@ from typing import Callable
 
 import numpy as np
 
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.validate import frame_problems
 from tritool.geometry.camera import fov_deg
 

@@ -33,7 +33,7 @@ class TrainConfig:
     num_workers: int | None = None  # DataLoader processes decoding images; None: automatic (dataset.auto_workers)
     cams: str = "all"
     val_scenes: list[str] | None = None  # held out besides the manifest's val split (see train.run_scenes)
-    time_budget_s: float | None = None  # wall-clock budget of the training loop; plans the step count (budget.py)
+    time_budget_s: float | None = None  # wall-clock budget of the training loop; plans the step count (time_budget.py)
     threads: int | None = None  # intra-op threads; None: chosen at the start (engine/threads.py); runs record theirs
     motion_compensation: bool = True  # each camera at its own image's ego pose, in the frame's reference ego frame
     max_image_pixels: int | None = DEFAULT_MAX_IMAGE_PIXELS  # decoding refuses images whose header claims more

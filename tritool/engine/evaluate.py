@@ -32,7 +32,7 @@ import torch
 from tritool import __version__
 from tritool.data.dataset import auto_workers, frame_loader, load_view, resolve_cameras, size_key
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
-from tritool.data.shards import ShardSet, manifest_hash
+from tritool.data.frame_shards import ShardSet, manifest_hash
 from tritool.errors import TritoolError
 from tritool.metrics.image import METRIC_SETTINGS, mean_std, psnr, ssim
 from tritool.metrics.report import REPORT_TITLE

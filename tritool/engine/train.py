@@ -8,7 +8,7 @@ Threads (engine/threads.py): a new run uses `train.threads` (--threads), else an
 set, else one thread per core found idle at its start; the count is saved (`thread_choice`) and a resume
 sets it again (results depend on it).
 
-Time budget (`train.time_budget_s`, `fit --time-budget-min`; engine/budget.py): the step count is planned
+Time budget (`train.time_budget_s`, `fit --time-budget-min`; engine/time_budget.py): the step count is planned
 at the end of the warm-up and re-planned as the measured speed changes, the cosine following each plan to
 its floor; every plan is recorded (config.json and each checkpoint `time_budget`), so a resume replays
 them. Should the machine slow down faster than the plans can follow, the run stops at the budget and
@@ -34,7 +34,7 @@ import torch.distributed as dist
 from tritool import __version__
 from tritool.atomic import write_bytes_atomic, write_json_atomic
 from tritool.data.dataset import FrameDataset, FrameLoader
-from tritool.engine.budget import (BUDGET_MARGIN, BUDGET_PROBE_STEPS, Plan, TimeBudget,  # noqa: F401
+from tritool.engine.time_budget import (BUDGET_MARGIN, BUDGET_PROBE_STEPS, Plan, TimeBudget,  # noqa: F401
                                    budget_plan_step, planned_steps)
 from tritool.engine.checkpoint import (CKPT_DIR, CONFIG, FINAL, METRICS, build_model, checkpoints, config_of,  # noqa: F401
                                        load_checkpoint, load_model, run_artefacts, run_config, save_checkpoint)
@@ -182,7 +182,7 @@ def run_scenes(data: Path, val_scenes: list[str] | None) -> tuple[list[str], lis
     """(train_scenes, heldout_scenes) of a new run. The held-out rule (SPEC §1): a run holds out every scene
     the manifest does not put in its train split (its val scenes) and every --val-scenes scene, and trains
     on exactly the rest. So a scene the manifest calls val is never trained on, whatever the options."""
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
 
     ds = ShardSet(data)
     all_scenes = ds.scenes()
@@ -257,7 +257,7 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
 
 
 def _fit(data, run_dir, cfg, resume, on_step, device, on_event, clock) -> dict:
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
     from tritool.model.losses import ReconstructionLoss
 
     d = init_distributed()

@@ -20,7 +20,7 @@ from tritool import __version__
 from tritool.atomic import write_json_atomic
 from tritool.data.dataset import frame_loader, resolve_cameras
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
-from tritool.data.shards import ShardSet, manifest_hash
+from tritool.data.frame_shards import ShardSet, manifest_hash
 from tritool.data.sources.base import Unit
 from tritool.engine.checkpoint import load_run
 from tritool.errors import TritoolError

@@ -29,7 +29,7 @@ from tritool.atomic import lock_folder
 from tritool.data.frame import Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.data.schema import FORMAT_NAME, FORMAT_VERSION, FrameShardWriter
-from tritool.data.shards import (
+from tritool.data.frame_shards import (
     MANIFEST,
     ShardSet,
     build_manifest,

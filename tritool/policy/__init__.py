@@ -6,11 +6,11 @@ variant, training, prediction, and the planning metrics, references and statisti
     model.py              Policy and its sensors (none / patch / triplane / triplane-ft / Flex)
     variants.py           VARIANTS (the registry), SENSORS, build_policy
     samples.py            anchors: trajectories, targets, sensor inputs, scene splits
-    train.py              PolicyConfig, train_policy, predict
+    training.py           PolicyConfig, train_policy, predict
     metrics.py            ADE / FDE / minADE_K, swept-footprint collisions
     references.py         constant velocity, nearest past, nearest-past hedge
     stats.py              scene bootstrap, paired differences
-    evaluate.py           per-anchor metrics and group summaries
+    anchor_scores.py      per-anchor metrics and group summaries
 
 `tritool bench policy` (tritool/bench/policy.py) is the benchmark that drives them.
 """

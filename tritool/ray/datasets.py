@@ -2,7 +2,7 @@
 IPC files, so this is one: a Datasource with one read task per shard that memory-maps it and hands Ray its
 record batches (one row per frame), grouped into blocks of about `block_bytes`.
 
-What the folder's readers check, this one does too, with their functions: the manifest (tritool.data.shards
+What the folder's readers check, this one does too, with their functions: the manifest (tritool.data.frame_shards
 .read_manifest: JSON, format and version, schema, shard paths inside the folder, nothing listed twice), each
 shard's place (inside the folder, symlinks resolved), size and, with `verify` (default on, as ShardSet's),
 sha256 (shard_file_problem: in the read task, so the hashing runs on the workers next to the data), and its
@@ -43,7 +43,7 @@ def _shard_tables(root: str, entry: dict, schema: pa.Schema, kind: str, verify: 
     """Read task body: one shard -> Arrow tables of whole frames (about block_bytes each), checked first."""
     import pyarrow.compute as pc
 
-    from tritool.data.shards import shard_file_problem
+    from tritool.data.frame_shards import shard_file_problem
 
     path = Path(root) / entry["file"]
     problem = shard_file_problem(os.path.realpath(root), path, entry, verify=verify)
@@ -122,7 +122,7 @@ def read_shards(path: str | Path, split: str = "all", columns: Sequence[str] | N
     (not the manifest's unless DataContext.get_current().execution_options.preserve_order is set).
     verify: each shard's sha256 against its manifest before its first read (in its read task)."""
     from tritool.data.schema import FRAME_SCHEMA
-    from tritool.data.shards import ShardSet
+    from tritool.data.frame_shards import ShardSet
 
     ds = ShardSet(path, verify=False)  # the manifest, checked; shards are checked in the read tasks
     if split not in ("all", "train", "val"):

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from tritool.data.shards import RowRef, read_manifest, shard_file_problem, unique_rows
+from tritool.data.frame_shards import RowRef, read_manifest, shard_file_problem, unique_rows
 from tritool.errors import TritoolError
 from tritool.model.triplane import PLANES
 from tritool.tokens.patchify import TokenLayout
@@ -24,7 +24,7 @@ from tritool.tokens.schema import SCHEMA_FILE, TOKENS_FORMAT, TOKENS_MANIFEST, T
 
 class TokenDataset(torch.utils.data.Dataset):
     """Token shards of one export-tokens folder. The manifest is untrusted and checked as frame manifests are
-    (tritool.data.shards.read_manifest: schema, shard paths inside the folder, nothing listed twice) and its
+    (tritool.data.frame_shards.read_manifest: schema, shard paths inside the folder, nothing listed twice) and its
     layout against the token layout it describes; each shard must lie inside the folder (symlinks resolved),
     match its size and (verify, default on) sha256, and hold the Arrow schema that layout gives; no frame
     may appear twice. Problems are one TritoolError naming the file."""

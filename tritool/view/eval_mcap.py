@@ -35,7 +35,7 @@ import numpy as np
 from tritool.atomic import atomic_path
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import encode_png
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources.mcap.topics import DERIVED_FROM_KEY
 from tritool.synthetic.write_mcap import McapLayout, McapOut, frame_events, image_event, static_tf_event
 from tritool.geometry.se3 import invert_T

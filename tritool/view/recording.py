@@ -40,7 +40,7 @@ from tritool.data.dataset import (frame_inputs, is_distorted, load_views, refere
                                   size_key)
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS, check_encoded, encode_jpeg, encode_png
-from tritool.data.shards import ShardSet, manifest_hash
+from tritool.data.frame_shards import ShardSet, manifest_hash
 from tritool.engine.evaluate import SSIM_MIN_SIDE  # below it SSIM is not logged
 from tritool.errors import TritoolError
 from tritool.geometry.camera import K_pixel_corner_origin
