@@ -7,7 +7,7 @@
 
 What runs is fit's step, from fit's own pieces: `get_fit_preset("paper")` (96x96x48 grid, D_f 192,
 DINOv2-small built from scratch: no download, 320x512, 8192 L1 rays + 4 LPIPS patches of 32x32), the
-model `build_model` makes, `select_rays` and `_loss` from tritool/engine/train.py, AdamW with fit's
+model `build_model` makes, `select_rays` (model/render/rays.py) and `_loss` (engine/train.py), AdamW with fit's
 clipping, and on CUDA fit's bf16 autocast around the model. The model call is split into its three
 parts exactly as `TriplaneAutoencoder.forward` composes them (encoder -> lifting -> renderer), each
 timed on its own, then the loss (L1 + LPIPS: LPIPS dominates it), backward and the optimizer step.
@@ -140,7 +140,8 @@ def run_case(case: dict) -> dict:
     from lifting import make_rig  # the shared 7-camera rig (benchmarks/lifting.py)
 
     from tritool.engine.config import get_fit_preset, override_fit
-    from tritool.engine.train import _loss, build_model, select_rays, step_generator
+    from tritool.engine.train import _loss, build_model, step_generator
+    from tritool.model.render.rays import select_rays
     from tritool.errors import TritoolError
     from tritool.model.losses import ReconstructionLoss
     from tritool.model.presets import parameter_counts

@@ -5,7 +5,8 @@ model/render/rays.py: (camera, row, column) of every ray, random rays first, the
 
 import torch
 
-from tritool.engine.train import select_rays, step_generator
+from tritool.engine.train import step_generator
+from tritool.model.render.rays import select_rays
 
 B, N, H, W = 2, 3, 12, 16
 

@@ -110,7 +110,8 @@ def autodecode(frames: list[dict], cfg: FitConfig, ad: AutodecodeConfig,
                ) -> AutodecodeResult:
     """Fit FramePlanes + a fresh renderer of cfg.model to `frames` (see the module docstring)."""
     from tritool.engine.train import (BUDGET_PROBE_STEPS, DistInfo, StepBatchSampler, _loss, lr_at, planned_steps,
-                                      select_rays, step_generator)
+                                      step_generator)
+    from tritool.model.render.rays import select_rays
     from tritool.model.losses import ReconstructionLoss
     from tritool.model.render import Renderer
 

@@ -42,6 +42,7 @@ from tritool.engine.config import FitConfig
 from tritool import machine
 from tritool.engine.threads import ThreadChoice, check_threads, resolve_threads
 from tritool.errors import TritoolError
+from tritool.model.render.rays import select_rays
 
 
 # ------------------------------------------------------------------------------------------ distributed
@@ -115,49 +116,6 @@ def lr_at(step: int, cfg, budget: TimeBudget | None = None) -> float:
     else:
         progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
-
-
-# ------------------------------------------------------------------------------------------ rays
-
-
-def select_rays(batch: dict, n_rays: int, n_patches: int, patch: int, stride: int, g: torch.Generator):
-    """Random rays (L1) and square patches (LPIPS) over all cameras of a batch of frames.
-
-    Returns origins/dirs (B, R, 3), target rgb (B, R, 3), target depth (B, R) or None, and the number of
-    leading rays that are random (the rest are n_patches * patch^2 patch pixels, patch-major, rows first).
-    """
-    from tritool.model.render.rays import camera_rays
-
-    images, K, T = batch["images"], batch["K"], batch["T_ego_cam"]
-    B, N, _, H, W = images.shape
-    depth = batch.get("depth")
-    cam_idx, uv = [], []
-    # random rays: uniform over (camera, pixel)
-    c = torch.randint(0, N, (B, n_rays), generator=g)
-    u = torch.randint(0, W, (B, n_rays), generator=g)
-    v = torch.randint(0, H, (B, n_rays), generator=g)
-    cam_idx.append(c)
-    uv.append(torch.stack([u, v], -1))
-    if n_patches:
-        span = stride * (patch - 1) + 1
-        if span > H or span > W:
-            raise TritoolError(f"LPIPS patch {patch}x{patch} (stride {stride}) does not fit {H}x{W} images; "
-                               "lower train.patch_size")
-        pc = torch.randint(0, N, (B, n_patches), generator=g)
-        u0 = torch.randint(0, W - span + 1, (B, n_patches), generator=g)
-        v0 = torch.randint(0, H - span + 1, (B, n_patches), generator=g)
-        offs = torch.arange(patch) * stride
-        pu = (u0[..., None, None] + offs[None, None, None, :]).expand(B, n_patches, patch, patch)
-        pv = (v0[..., None, None] + offs[None, None, :, None]).expand(B, n_patches, patch, patch)
-        cam_idx.append(pc[..., None, None].expand(B, n_patches, patch, patch).reshape(B, -1))
-        uv.append(torch.stack([pu, pv], -1).reshape(B, -1, 2))
-    cam_idx = torch.cat(cam_idx, 1)  # (B, R)
-    uv = torch.cat(uv, 1)  # (B, R, 2) long
-    bi = torch.arange(B)[:, None].expand_as(cam_idx)
-    target = images[bi, cam_idx, :, uv[..., 1], uv[..., 0]]  # (B, R, 3)
-    target_depth = depth[bi, cam_idx, uv[..., 1], uv[..., 0]] if depth is not None else None
-    origins, dirs = camera_rays(K[bi, cam_idx], T[bi, cam_idx], uv.float()[..., None, :])
-    return origins[..., 0, :], dirs[..., 0, :], target, target_depth, n_rays
 
 
 # ------------------------------------------------------------------------------------------ run directory

@@ -1,4 +1,4 @@
-"""Camera rays and pixel selection for training (SPEC §1, §4).
+"""Camera rays and pixel selection for training (SPEC §1, §4): fit's sampler is `select_rays`.
 
 Pixel coordinates are (u, v) = (column, row) with pixel centres at integers, as in
 tritool.geometry.camera. Ray directions come from `pixel_rays`: d = R_ego_cam K^-1 [u, v, 1], which has
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import torch
 
+from tritool.errors import TritoolError
 from tritool.geometry.camera import pixel_rays
 from tritool.model.precision import float32_geometry, full_precision
 
@@ -37,7 +38,9 @@ def image_pixels(height: int, width: int, device=None, dtype=torch.float32) -> t
 
 def sample_random_pixels(height: int, width: int, n: int, generator: torch.Generator | None = None,
                          device=None) -> torch.Tensor:
-    """n distinct uniformly random pixel centres (u, v), float (n, 2). n may not exceed H*W."""
+    """n distinct uniformly random pixel centres (u, v) of one image, float (n, 2). n may not exceed H*W.
+    Not fit's draw (select_rays draws with replacement over every camera's pixels): the renderer's benchmark
+    and tests use it for rays without repeats."""
     if n > height * width:
         raise ValueError(f"cannot draw {n} distinct pixels from a {height}x{width} image")
     flat = torch.randperm(height * width, generator=generator, device=device)[:n]
@@ -68,3 +71,38 @@ def gather_pixels(images: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     idx = uv[..., 1].long() * W + uv[..., 0].long()  # (B, R)
     flat = images.reshape(B, C, H * W)
     return torch.gather(flat, 2, idx[:, None, :].expand(B, C, idx.shape[1])).transpose(1, 2)
+
+
+def select_rays(batch: dict, n_rays: int, n_patches: int, patch: int, stride: int, g: torch.Generator):
+    """fit's rays: random rays (L1) and square patches (LPIPS) over all cameras of a batch of frames.
+
+    batch: images (B, N, 3, H, W), K (B, N, 3, 3), T_ego_cam (B, N, 4, 4), optional depth (B, N, H, W).
+    Random rays are uniform over (camera, pixel), with replacement; each patch is one camera's
+    (sample_patches, corners uniform over the positions that keep it inside the image). Draws come from `g`
+    in a fixed order (rays' cameras, columns, rows; patches' cameras, then corners): resumed runs replay them.
+    Returns origins/dirs (B, R, 3), target rgb (B, R, 3), target depth (B, R) or None, and the number of
+    leading rays that are random (the rest are n_patches * patch^2 patch pixels, patch-major, rows first).
+    """
+    images, K, T = batch["images"], batch["K"], batch["T_ego_cam"]
+    B, N, _, H, W = images.shape
+    depth = batch.get("depth")
+    c = torch.randint(0, N, (B, n_rays), generator=g)
+    u = torch.randint(0, W, (B, n_rays), generator=g)
+    v = torch.randint(0, H, (B, n_rays), generator=g)
+    cam_idx, uv = [c], [torch.stack([u, v], -1)]
+    if n_patches:
+        span = stride * (patch - 1) + 1
+        if span > H or span > W:
+            raise TritoolError(f"LPIPS patch {patch}x{patch} (stride {stride}) does not fit {H}x{W} images; "
+                               "lower train.patch_size")
+        pc = torch.randint(0, N, (B, n_patches), generator=g)
+        pixels = sample_patches(H, W, patch, B * n_patches, stride, generator=g).long()  # (B*n_patches, P, P, 2)
+        cam_idx.append(pc[..., None, None].expand(B, n_patches, patch, patch).reshape(B, -1))
+        uv.append(pixels.reshape(B, -1, 2))
+    cam_idx = torch.cat(cam_idx, 1)  # (B, R)
+    uv = torch.cat(uv, 1)  # (B, R, 2) long
+    bi = torch.arange(B)[:, None].expand_as(cam_idx)
+    target = images[bi, cam_idx, :, uv[..., 1], uv[..., 0]]  # (B, R, 3)
+    target_depth = depth[bi, cam_idx, uv[..., 1], uv[..., 0]] if depth is not None else None
+    origins, dirs = camera_rays(K[bi, cam_idx], T[bi, cam_idx], uv.float()[..., None, :])
+    return origins[..., 0, :], dirs[..., 0, :], target, target_depth, n_rays
