@@ -12,7 +12,7 @@ from tests.data.fixtures import FakeSource
 from tests.engine_fixtures import tiny_run_on_three_scenes
 from tritool.cli.app import app
 from tritool.jobs.ingest import IngestOptions, ingest
-from tritool.engine.evaluate import equal_budget_baseline
+from tritool.engine.baselines import equal_budget_baseline
 
 runner = CliRunner()
 
@@ -149,7 +149,7 @@ class _ListSource(FakeSource):
 
 def test_previous_frame_refs_follow_the_log_across_a_split(tmp_path):
     from tritool.data.frame_shards import ShardSet
-    from tritool.engine.evaluate import previous_frame_refs
+    from tritool.engine.baselines import previous_frame_refs
 
     t0 = 1_700_000_000_000_000_000
     scenes = {"f01": _log_frames("f01", 0, 2, t0), "f2": _log_frames("f2", 2, 1, t0),

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from tests.engine_fixtures import tiny_run_on_three_scenes
 from tritool.cli.app import app
-from tritool.engine import evaluate as ev
+from tritool.engine import eval_memory as ev
 from tritool.errors import TritoolError
 
 runner = CliRunner()

@@ -43,7 +43,7 @@ def eval_cmd(
     from tritool.data.frame_shards import verifying_shards
     from tritool.engine.evaluate import EvalRequest, check_output_dir, eval_output_dir, eval_output_folder, evaluate
     from tritool.metrics.report import per_camera_table, summary_table, write_outputs, write_report
-    from tritool.view import check_output_file
+    from tritool.store.folder import check_output_file
     from tritool.view.eval_mcap import eval_mcap
 
     with user_errors(), verifying_shards(not no_verify):

@@ -41,7 +41,7 @@ def view_cmd(
     from tritool.data.dataset import parse_hw
     from tritool.data.frame_shards import verifying_shards
     from tritool.errors import TritoolError
-    from tritool.view import check_output_file
+    from tritool.store.folder import check_output_file
     from tritool.view.recording import ViewRequest, write_recording
 
     with user_errors(), verifying_shards(not no_verify):

@@ -16,20 +16,13 @@ from rich.text import Text
 
 from tritool.atomic import atomic_path, write_bytes_atomic, write_json_atomic
 from tritool.data.images import encode_png
-from tritool.store.writer import safe_name
 from tritool.errors import printable
+from tritool.metrics.tables import number
+from tritool.store.writer import safe_name
 
 REPORT_TITLE = "<title>tritool eval-recon</title>"  # also what says a --report folder is eval-recon's
 
 CSV_FIELDS = ["scene", "frame_index", "cam_set", "resolution", "camera", "method", "psnr", "ssim", "lpips"]
-
-
-def fmt(v: float, digits: int) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "-"
-    if math.isinf(v):
-        return "inf"
-    return f"{v:.{digits}f}"
 
 
 def _cell(value) -> Text:
@@ -46,9 +39,9 @@ def summary_table(summary: list[dict], split: str) -> Table:
         t.add_column(col)
     for e in summary:
         row = [e["cam_set"], e["resolution"], method_label(e),
-               f"{fmt(e['psnr_mean'], 2)} ± {fmt(e['psnr_std'], 2)}", f"{fmt(e['ssim_mean'], 4)} ± {fmt(e['ssim_std'], 4)}"]
+               f"{number(e['psnr_mean'], 2)} ± {number(e['psnr_std'], 2)}", f"{number(e['ssim_mean'], 4)} ± {number(e['ssim_std'], 4)}"]
         if with_lpips:
-            row.append(f"{fmt(e['lpips_mean'], 4)} ± {fmt(e['lpips_std'], 4)}")
+            row.append(f"{number(e['lpips_mean'], 4)} ± {number(e['lpips_std'], 4)}")
         row.append(str(e["frames"]))
         t.add_row(*map(_cell, row), style="bold" if e["method"] == "triplane" else None)
     return t
@@ -60,8 +53,8 @@ def method_label(e: dict) -> str:
     same = e.get("triplane_same_images")
     if e["method"] != "previous_frame" or same is None:
         return e["method"]
-    return (f"previous_frame ({e['images']} images; triplane on them {fmt(same['psnr_mean'], 2)} / "
-            f"{fmt(same['ssim_mean'], 4)})")
+    return (f"previous_frame ({e['images']} images; triplane on them {number(same['psnr_mean'], 2)} / "
+            f"{number(same['ssim_mean'], 4)})")
 
 
 def per_camera_table(summary: list[dict]) -> Table:
@@ -72,7 +65,7 @@ def per_camera_table(summary: list[dict]) -> Table:
         if e["method"] != "triplane":
             continue
         for cam, m in e["per_camera"].items():
-            t.add_row(*map(_cell, (e["cam_set"], e["resolution"], cam, fmt(m["psnr_mean"], 2), fmt(m["ssim_mean"], 4))))
+            t.add_row(*map(_cell, (e["cam_set"], e["resolution"], cam, number(m["psnr_mean"], 2), number(m["ssim_mean"], 4))))
     return t
 
 
@@ -208,9 +201,9 @@ def write_report(result: dict, pictures: list[dict], report_dir: Path) -> Path:
         items.append((pic, grid.name, pca.name))
     rows = "".join(
         f"<tr><td>{_h(e['cam_set'])}</td><td>{_h(e['resolution'])}</td><td>{_h(method_label(e))}</td>"
-        f"<td>{_h(fmt(e['psnr_mean'], 2))} ± {_h(fmt(e['psnr_std'], 2))}</td>"
-        f"<td>{_h(fmt(e['ssim_mean'], 4))} ± {_h(fmt(e['ssim_std'], 4))}</td>"
-        f"<td>{_h(fmt(e.get('lpips_mean', float('nan')), 4))}</td><td>{_h(e['frames'])}</td></tr>"
+        f"<td>{_h(number(e['psnr_mean'], 2))} ± {_h(number(e['psnr_std'], 2))}</td>"
+        f"<td>{_h(number(e['ssim_mean'], 4))} ± {_h(number(e['ssim_std'], 4))}</td>"
+        f"<td>{_h(number(e.get('lpips_mean', float('nan')), 4))}</td><td>{_h(e['frames'])}</td></tr>"
         for e in result["summary"]
     )
     figs = "".join(

@@ -1,8 +1,10 @@
-"""Output folders of resumable commands (ingest, export-tokens, eval-recon): checked, created, locked, cleaned.
+"""The output-folder rule of every command that writes one (ingest, export-tokens, eval-recon, view's files):
+checked, created, locked, cleaned.
 
 A folder is written only if it is new, empty, or this kind of tritool output (check_output_folder); it is
 locked against a second tritool process for the command (atomic.lock_folder) and cleared of tritool's own
-temp files only (atomic.remove_stale_tmp), never of anything else.
+temp files only (atomic.remove_stale_tmp), never of anything else. Before any work a command can ask
+whether a folder (check_output_dir) or a file (check_output_file) could be written at all (check_can_create).
 """
 
 from __future__ import annotations
@@ -71,6 +73,47 @@ def check_output_folder(out_dir: Path, manifest_name: str, format_name: str,
     shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
     raise TritoolError(f"holds files tritool did not write ({shown}) and is not a {format_name} folder; "
                        f"choose a new or empty {option}", out_dir)
+
+
+def check_can_create(path: Path, option: str) -> None:
+    """Fail when nothing can be created at `path` (which does not exist yet): a file above it, or a nearest
+    existing folder that is not writable."""
+    p = Path(path)
+    parent = p.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise TritoolError(f"{option}: {parent} is a file, so no folder can be made below it", p)
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise TritoolError(f"{option}: cannot create anything in {parent} (not writable)", p)
+
+
+def check_output_dir(path: Path, manifest_name: str, format_name: str,
+                     markers: dict[str, Callable[[Path], bool]] | None = None, option: str = "--out") -> None:
+    """Fail before any work when `path` cannot become this kind's output folder: an existing file, a file
+    above it, a folder that is not writable, or one check_output_folder refuses."""
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise TritoolError(f"{option} is an existing file, not a folder", p)
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise TritoolError(f"{option}: folder is not writable", p)
+        check_output_folder(p, manifest_name, format_name, markers=markers, option=option)
+        return
+    check_can_create(p, option)
+
+
+def check_output_file(path: Path, option: str) -> None:
+    """Fail before any work when `path` cannot become an output file: an existing folder there, a file that is
+    not writable, or a parent that cannot be created or written (an existing file is replaced atomically)."""
+    p = Path(path)
+    if p.is_dir():
+        raise TritoolError(f"{option} is an existing folder, not a file", p)
+    if p.exists():
+        if not os.access(p, os.W_OK) or not os.access(p.absolute().parent, os.W_OK | os.X_OK):
+            raise TritoolError(f"{option}: file is not writable", p)
+        return
+    check_can_create(p, option)
 
 
 def clear_stale_tmp(out_dir: Path) -> None:

@@ -41,11 +41,11 @@ from tritool.data.dataset import (frame_inputs, is_distorted, load_views, refere
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS, check_encoded, encode_jpeg, encode_png
 from tritool.data.frame_shards import ShardSet, manifest_hash
-from tritool.engine.evaluate import SSIM_MIN_SIDE  # below it SSIM is not logged
 from tritool.errors import TritoolError
 from tritool.geometry.camera import K_pixel_corner_origin
 from tritool.metrics.image import psnr, ssim
 from tritool.metrics.report import abs_error_u8, pca_basis, pca_colours, to_u8
+from tritool.metrics.scoring import SSIM_MIN_SIDE  # below it SSIM is not logged
 from tritool.view import planes as tri
 from tritool.view.blueprint import blueprint, eye_for_grid
 from tritool.view.entities import Paths
