@@ -8,7 +8,7 @@ import pytest
 from tests.data.fixtures import R_FWD
 from tritool.geometry import camera, se3
 from tritool.model.presets import get_preset
-from tritool.model.render.footprint import footprint_statistics, pixel_footprints
+from tritool.bench.footprint import footprint_statistics, pixel_footprints
 
 
 def _camera():

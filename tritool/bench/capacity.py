@@ -1,4 +1,4 @@
-"""`tritool bench capacity`: the capacity ladder, where reconstruction loses on real images (issue 21).
+"""`tritool bench capacity`: the capacity ladder, where reconstruction loses on real images.
 
 On the same frames, grid, D_f and renderer (one model preset + overrides):
   (a) the ceiling: the planes of every training frame optimised directly, with one renderer trained from
@@ -6,17 +6,18 @@ On the same frames, grid, D_f and renderer (one model preset + overrides):
       can hold at all. A bounded run is a lower bound of it; its convergence curve is in the outputs;
   (b) the autoencoder (`fit`, the same preset) on those training frames: amortisation loss = a - b;
   (c) the same autoencoder on held-out frames (scenes it never trained on): generalisation loss = b - c;
-beside the floors on the same images: mean colour (per camera over the training scenes), the previous frame
-(engine/evaluate.previous_frame_refs: the frame just before on the same rig, also across a log split into a
-trained and a held-out scene) and bicubic upsampling at the triplane's float count (equal budget). PSNR / SSIM
-per camera and mean (SPEC §6), at the training size and a larger one, plus where the pixels' content lies
-(model/render/footprint.py) from depth labels when the frames have them, else from stage (a)'s rendered depth.
+beside the floors on the same images (engine/baselines.py): mean colour (per camera over the training
+scenes), the previous frame (the frame just before on the same rig, also across a log split into a trained
+and a held-out scene) and bicubic upsampling at the triplane's float count (equal budget), every image scored
+as eval-recon scores it (metrics/scoring.py). PSNR / SSIM per camera and mean (SPEC §6), at the training size
+and a larger one, plus where the pixels' content lies (bench/footprint.py) from depth labels when the frames
+have them, else from stage (a)'s rendered depth.
 
 Outputs in the work folder: capacity.json (everything), capacity.md (the tables), strip_<stage>.png (one
 frame per stage: ground truth | reconstruction | |error| x4 | depth, rows = cameras), curve.png (stage a's
 convergence, and the autoencoder's training PSNR), footprint.png. The autoencoder trains in
 WORK/ae-<hash of its config and scenes>/ and is reused by a rerun with the same config (resumed if it was
-cut short); `run=` scores an existing run instead (its own scenes).
+cut short; bench/stages.py); `run=` scores an existing run instead (its own scenes).
 
 CPU seconds per step are process CPU time (every thread; the autoencoder's frames decode in-process,
 `train.num_workers=0`, so its CPU time counts the decode too) over steps.
@@ -25,7 +26,6 @@ CPU seconds per step are process CPU time (every thread; the autoencoder's frame
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -37,8 +37,19 @@ from typing import Callable
 import numpy as np
 import torch
 
+from tritool.bench.footprint import footprint_statistics
+from tritool.bench.harness import machine
+from tritool.bench.stages import autoencoder_stage, stage_hash
+from tritool.data.dataset import FrameDataset, resolve_cameras, size_key
+from tritool.data.frame_shards import ShardSet, manifest_hash
 from tritool.engine.autodecode import AutodecodeConfig, autodecode, converged_note, render_frames
-from tritool.errors import TritoolError
+from tritool.engine.baselines import (FLOORS, PREVIOUS_FRAME_RULE, PreviousViews, equal_budget_is_exact,
+                                      floor_images, previous_frame_refs, train_mean_colours, triplane_floats)
+from tritool.engine.checkpoint import load_run
+from tritool.engine.config import fit_config_to_dict, get_fit_preset, override_fit
+from tritool.errors import TritoolError, printable
+from tritool.metrics.scoring import check_score_sizes, score_image, summary
+from tritool.metrics.tables import markdown_table, number
 
 STAGES = ("a", "b", "c")
 STAGE_NAMES = {"a": "(a) ceiling: auto-decoding", "b": "(b) autoencoder, training frames",
@@ -106,23 +117,17 @@ def _scenes(cfg: CapacityConfig) -> tuple[list[str], list[str], list[str]]:
 
 
 def _items(ds, refs, cameras, hws, motion_compensation, max_pixels) -> list[dict]:
-    from tritool.data.dataset import FrameDataset
-
     fd = FrameDataset(ds, split=None, cameras=cameras, image_hw=hws[0], extra_hw=hws[1:], with_depth=True,
                       motion_compensation=motion_compensation, max_pixels=max_pixels, refs=refs)
     return [fd[i] for i in range(len(fd))]
 
 
 def _view(item: dict, hw, train_hw) -> dict:
-    from tritool.data.dataset import size_key
-
     return item if tuple(hw) == tuple(train_hw) else item["extra"][size_key(hw)]
 
 
 def _render_model(model, items, hws, train_hw) -> dict:
     """The autoencoder: encode each frame at the training size, render every camera at each size."""
-    from tritool.data.dataset import size_key
-
     out = {size_key(hw): ([], []) for hw in hws}
     with torch.no_grad():
         for it in items:
@@ -136,8 +141,6 @@ def _render_model(model, items, hws, train_hw) -> dict:
 
 
 def _render_autodecoded(res, items, hws, train_hw) -> dict:
-    from tritool.data.dataset import size_key
-
     planes = res.planes(list(range(len(items))))
     out = {}
     for hw in hws:
@@ -149,39 +152,36 @@ def _render_autodecoded(res, items, hws, train_hw) -> dict:
 
 def _fit_autoencoder(cfg: CapacityConfig, fit_cfg, fit_val: list[str], train: list[str], log) -> tuple[Path, dict]:
     """Train (or reuse, or resume) the ladder's autoencoder in WORK/ae-<hash>; returns (run dir, cost)."""
-    from tritool.data.frame_shards import manifest_hash
-    from tritool.engine.checkpoint import FINAL, checkpoints
-    from tritool.engine.config import fit_config_to_dict
-    from tritool.engine.train import fit
+    from tritool.atomic import write_json_atomic
+    from tritool.engine.checkpoint import checkpoints
 
     tc = fit_cfg.train
     tc = dataclasses.replace(tc, val_scenes=fit_val or None, num_workers=0,
                              steps=cfg.ae_steps if cfg.ae_steps else tc.steps,
                              time_budget_s=cfg.ae_minutes * 60.0 if cfg.ae_minutes else tc.time_budget_s)
     fit_cfg = dataclasses.replace(fit_cfg, train=tc)
-    key = json.dumps({"fit": fit_config_to_dict(fit_cfg), "train_scenes": train,
-                      "manifest": manifest_hash(Path(cfg.data))}, sort_keys=True)
-    run_dir = Path(cfg.work) / f"ae-{hashlib.sha256(key.encode()).hexdigest()[:12]}"
+    key = {"fit": fit_config_to_dict(fit_cfg), "train_scenes": train, "manifest": manifest_hash(Path(cfg.data))}
+    run_dir = Path(cfg.work) / f"ae-{stage_hash(key, 12)}"
     cost_file = run_dir / "capacity_cost.json"
-    if (run_dir / FINAL).exists() and cost_file.exists():
-        log(f"(b) reusing the autoencoder in {run_dir}")
-        return run_dir, json.loads(cost_file.read_text())
     done = checkpoints(run_dir)
-    resume = bool(done)
-    start = int(done[-1].stem.split("-")[-1]) if resume else 0  # checkpoints/step-0000250.pt
-    log(f"(b) training the autoencoder in {run_dir} ({f'resumed at step {start}' if resume else 'new'}, "
-        f"{tc.steps} steps at most{f', {cfg.ae_minutes:g} min budget' if cfg.ae_minutes else ''})")
+    start = int(done[-1].stem.split("-")[-1]) if done else 0  # checkpoints/step-0000250.pt
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    last = fit(cfg.data, run_dir, fit_cfg, resume=resume,
-               on_step=lambda m: log(f"(b) step {m['step']}/{m['steps_total']}: training-ray PSNR "
-                                     f"{m['train_psnr']:.2f} dB") if m["step"] % 250 == 0 else None)
+    last = autoencoder_stage(
+        cfg.data, run_dir, fit_cfg, log, reused=f"(b) reusing the autoencoder in {run_dir}",
+        training=lambda resume: f"(b) training the autoencoder in {run_dir} "
+                                f"({f'resumed at step {start}' if resume else 'new'}, {tc.steps} steps at most"
+                                f"{f', {cfg.ae_minutes:g} min budget' if cfg.ae_minutes else ''})",
+        finished=cost_file.exists,
+        on_step=lambda m: log(f"(b) step {m['step']}/{m['steps_total']}: training-ray PSNR "
+                              f"{m['train_psnr']:.2f} dB") if m["step"] % 250 == 0 else None)
+    if last is None:
+        return run_dir, json.loads(cost_file.read_text())
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    resumed = bool(done)
     steps_here = max(1, int(last.get("step", start)) - start)
     cost = {"steps": int(last.get("step", start)), "steps_timed": steps_here, "wall_s": wall, "cpu_s": cpu,
             "cpu_s_per_step": cpu / steps_here, "wall_s_per_step": wall / steps_here,
-            "stopped_by": last.get("stopped_by"), "resumed_at": start if resume else None}
-    from tritool.atomic import write_json_atomic
-
+            "stopped_by": last.get("stopped_by"), "resumed_at": start if resumed else None}
     write_json_atomic(cost_file, cost)
     return run_dir, cost
 
@@ -196,41 +196,55 @@ def _train_curve(run_dir: Path) -> list[dict]:
     return out
 
 
-def _score(rows: list, stage_or_floor: str, frame_set: str, items, refs, preds_by_hw: dict, cameras, train_hw):
-    from tritool.data.dataset import size_key
-    from tritool.metrics.image import psnr, ssim
+def _row(method: str, frame_set: str, ref, key: str, camera: str, gt: np.ndarray, pred: np.ndarray) -> dict:
+    return {"method": method, "frames": frame_set, "scene": ref.scene, "frame_index": ref.frame_index,
+            "resolution": key, "camera": camera, **score_image(gt, pred)}
 
+
+def _gt(item, hw, train_hw, k: int) -> np.ndarray:
+    return _view(item, hw, train_hw)["images"][k].permute(1, 2, 0).numpy().astype(np.float64)
+
+
+def _stage_rows(rows: list, stage: str, frame_set: str, items, refs, preds_by_hw: dict, cameras, train_hw) -> None:
+    """Rows of a stage's renderings: preds_by_hw[size key] (frames, cameras, 3, H, W)."""
     for fi, (it, ref) in enumerate(zip(items, refs)):
         for key, pred in preds_by_hw.items():
-            H, W = (int(x) for x in key.split("x"))
-            gts = _view(it, (H, W), train_hw)["images"]
+            hw = tuple(int(x) for x in key.split("x"))
             for k, c in enumerate(cameras):
-                p = pred(fi, k, c) if callable(pred) else pred[fi, k]
-                if p is None:
-                    continue
-                gt = gts[k].permute(1, 2, 0).numpy().astype(np.float64)
-                p = (p.permute(1, 2, 0).numpy() if torch.is_tensor(p) else p).astype(np.float64)
-                rows.append({"method": stage_or_floor, "frames": frame_set, "scene": ref.scene,
-                             "frame_index": ref.frame_index, "resolution": size_key((H, W)), "camera": c,
-                             "psnr": psnr(gt, p), "ssim": ssim(gt, p)})
+                rows.append(_row(stage, frame_set, ref, key, c, _gt(it, hw, train_hw, k),
+                                 pred[fi, k].permute(1, 2, 0).numpy().astype(np.float64)))
+
+
+def _floor_rows(rows: list, lad: "_Ladder", frame_set: str, items, refs, prev: list[dict]) -> None:
+    """Rows of the floors (engine/baselines.floor_images) on one frame set, per size and floor; no equal
+    budget where it holds the images exactly (capacity.json "equal_budget_exact")."""
+    n = len(lad.cameras)
+    for hw in lad.hws:
+        key = size_key(hw)
+        by_floor: dict[str, list] = {f: [] for f in FLOORS}
+        for fi, (it, ref) in enumerate(zip(items, refs)):
+            for k, c in enumerate(lad.cameras):
+                gt = _gt(it, hw, lad.train_hw, k)
+                p = prev[fi].get(key, {}).get(c)
+                p = None if p is None else p.permute(1, 2, 0).numpy().astype(np.float64)
+                for f, pred in floor_images(gt, c, lad.means, p, n, lad.floats,
+                                            equal_budget=not equal_budget_is_exact(lad.floats, n, hw)).items():
+                    by_floor[f].append(_row(f, frame_set, ref, key, c, gt, pred))
+        for f in FLOORS:
+            rows += by_floor[f]
 
 
 def summarise(rows: list[dict], cameras: list[str]) -> list[dict]:
-    from tritool.metrics.image import mean_std
-
+    """Mean/std per (frame set, size, stage or floor), and per camera with rows (metrics.scoring.summary)."""
     out = []
     keys = sorted({(r["frames"], r["resolution"], r["method"]) for r in rows},
                   key=lambda k: (k[0] != "train", [int(x) for x in k[1].split("x")], k[2]))
     for frame_set, res, method in keys:
         sel = [r for r in rows if (r["frames"], r["resolution"], r["method"]) == (frame_set, res, method)]
-        e = {"frames": frame_set, "resolution": res, "method": method, "images": len(sel),
-             "frame_count": len({(r["scene"], r["frame_index"]) for r in sel})}
-        for m in ("psnr", "ssim"):
-            e[f"{m}_mean"], e[f"{m}_std"] = mean_std([r[m] for r in sel])
-        e["per_camera"] = {c: {"psnr_mean": mean_std([r["psnr"] for r in sel if r["camera"] == c])[0],
-                               "ssim_mean": mean_std([r["ssim"] for r in sel if r["camera"] == c])[0]}
-                           for c in cameras if any(r["camera"] == c for r in sel)}
-        out.append(e)
+        s = summary(sel, ("psnr", "ssim"), cameras, every_camera=False)
+        out.append({"frames": frame_set, "resolution": res, "method": method, "images": s["images"],
+                    "frame_count": s["frames"], **{k: v for k, v in s.items() if k.endswith(("_mean", "_std"))},
+                    "per_camera": s["per_camera"]})
     return out
 
 
@@ -238,24 +252,56 @@ def _entry(summary, frame_set, res, method):
     return next((e for e in summary if (e["frames"], e["resolution"], e["method"]) == (frame_set, res, method)), None)
 
 
+@dataclass
+class _Ladder:
+    """What every stage of one ladder shares: config, data, scenes, frames, sizes, and the floors' inputs."""
+
+    cfg: CapacityConfig
+    fit_cfg: object
+    ds: ShardSet
+    run: object  # an existing run (--run) or None
+    train_scenes: list[str]
+    heldout_scenes: list[str]
+    fit_val: list[str]
+    cameras: list[str]
+    train_hw: tuple[int, int]
+    hws: list[tuple[int, int]]
+    train_refs: list
+    held_refs: list
+    train_items: list[dict]
+    held_items: list[dict]
+    floats: int
+    means: dict = field(default_factory=dict)
+
+
 def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tuple[dict, dict]:
     """The ladder; returns (result for capacity.json, pictures for write_outputs)."""
-    from tritool.bench.harness import machine
-    from tritool.data.dataset import resolve_cameras, size_key
-    from tritool.data.frame_shards import ShardSet, manifest_hash
-    from tritool.engine.checkpoint import load_run
-    from tritool.engine.config import fit_config_to_dict, get_fit_preset, override_fit
-    from tritool.engine.evaluate import (PREVIOUS_FRAME_RULE, PreviousViews, check_score_sizes, equal_budget_baseline,
-                                         previous_frame_refs, train_mean_colours)
-    from tritool.model.render.footprint import footprint_statistics
+    load0 = os.getloadavg()
+    t_start = time.perf_counter()
+    lad = _ladder(cfg, log)
+    rows: list[dict] = []
+    pictures: dict = {}
+    stages: dict = {}
+    previous = _floors(lad, rows)
+    rendered_depth = _stage_a(lad, rows, pictures, stages, log) if "a" in cfg.stages else None
+    if any(s in cfg.stages for s in ("b", "c")):
+        rendered_b = _stages_bc(lad, rows, pictures, stages, log)
+        rendered_depth = rendered_depth or rendered_b  # the ceiling's depth first
+    result: dict = {"stages": stages, "footprint": _footprint(lad, rendered_depth)}
+    summary_ = summarise(rows, lad.cameras)
+    result.update(_summary_fields(lad, summary_, rows, previous))
+    result.update({"machine": {**machine(), "loadavg_start": load0, "loadavg_end": os.getloadavg()},
+                   "wall_s": time.perf_counter() - t_start})
+    return result, pictures
 
+
+def _ladder(cfg: CapacityConfig, log) -> _Ladder:
+    """Checks, scenes, the frames of each set and their items at every size, before any training."""
     stages = tuple(cfg.stages)
     bad = sorted(set(stages) - set(STAGES))
     if bad or not stages:
         raise TritoolError(f"--stages: unknown stage(s) {bad}; choose from {', '.join(STAGES)}")
     check_score_sizes(cfg.resolutions or [], "--resolution")  # before any training, as eval-recon checks
-    load0 = os.getloadavg()
-    t_start = time.perf_counter()
     fit_cfg = override_fit(get_fit_preset(cfg.preset), list(cfg.overrides))
     ds = ShardSet(cfg.data)
     train_scenes, heldout_scenes, fit_val = _scenes(cfg)
@@ -270,7 +316,7 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
             heldout_scenes = [s for s in heldout_scenes if s in set(cfg.scenes)]
         if not train_scenes:
             raise TritoolError(f"--run trained on {run.train_scenes}, none of which is in --data", cfg.data)
-    mc = fit_cfg.model
+    mc, tc = fit_cfg.model, fit_cfg.train
     train_hw = tuple(mc.image_hw)
     check_score_sizes([train_hw], "the training size (model.image_hw)")
     hws = [tuple(h) for h in (cfg.resolutions or default_resolutions(train_hw))]
@@ -282,126 +328,122 @@ def run_capacity(cfg: CapacityConfig, log: Callable[[str], None] = print) -> tup
     if "c" in stages and not held_refs:
         raise TritoolError("stage (c) needs held-out frames: the manifest's val scenes or --val-scenes "
                            f"(scenes: {ds.scenes()})", cfg.data)
-    tc = fit_cfg.train
     log(f"frames: train {[(r.scene, r.frame_index) for r in train_refs]}, held out "
         f"{[(r.scene, r.frame_index) for r in held_refs]}; cameras {cameras}; sizes {[size_key(h) for h in hws]}")
-    train_items = _items(ds, train_refs, cameras, hws, tc.motion_compensation, tc.max_image_pixels)
-    held_items = _items(ds, held_refs, cameras, hws, tc.motion_compensation, tc.max_image_pixels) if held_refs else []
+    items = [_items(ds, refs, cameras, hws, tc.motion_compensation, tc.max_image_pixels) if refs else []
+             for refs in (train_refs, held_refs)]
+    return _Ladder(cfg, fit_cfg, ds, run, train_scenes, heldout_scenes, fit_val, cameras, train_hw, hws, train_refs,
+                   held_refs, items[0], items[1], triplane_floats(mc.grid_spec().shape, mc.feat_dim))
 
-    grid = mc.grid_spec()
-    floats = mc.feat_dim * sum(a * b for a, b in ((grid.shape[0], grid.shape[1]), (grid.shape[0], grid.shape[2]),
-                                                  (grid.shape[1], grid.shape[2])))
-    rows: list[dict] = []
-    pictures: dict = {}
-    result: dict = {"stages": {}}
 
-    # ---- floors on both frame sets
-    means = train_mean_colours(ds, cameras, train_scenes, max_pixels=tc.max_image_pixels)
-    previous = previous_frame_refs(ds, train_refs + held_refs)
-    prev_views = PreviousViews(ds, cameras, hws, tc.max_image_pixels)
-    for frame_set, items, refs in (("train", train_items, train_refs), ("heldout", held_items, held_refs)):
-        if not items:
-            continue
-        prev = [prev_views.get(previous[(r.scene, r.frame_index)]) for r in refs]
-        for hw in hws:
-            key = size_key(hw)
-            _score(rows, "mean_colour", frame_set, items, refs,
-                   {key: lambda fi, k, c: np.broadcast_to(np.asarray(means[c]), (*hw, 3))}, cameras, train_hw)
-            _score(rows, "previous_frame", frame_set, items, refs,
-                   {key: lambda fi, k, c, key=key: prev[fi].get(key, {}).get(c)}, cameras, train_hw)
-            if floats >= len(cameras) * 3 * hw[0] * hw[1]:
-                continue  # the budget holds the images exactly: no reference to beat (capacity.json "equal_budget_exact")
-            _score(rows, "equal_budget", frame_set, items, refs,
-                   {key: lambda fi, k, c, hw=hw, items=items: equal_budget_baseline(
-                       _view(items[fi], hw, train_hw)["images"][k].permute(1, 2, 0).numpy().astype(np.float64),
-                       len(cameras), floats)[0]}, cameras, train_hw)
+def _floors(lad: _Ladder, rows: list) -> dict:
+    """The floors' rows on both frame sets; returns each frame's previous frame (or None)."""
+    tc = lad.fit_cfg.train
+    lad.means = train_mean_colours(lad.ds, lad.cameras, lad.train_scenes, max_pixels=tc.max_image_pixels)
+    previous = previous_frame_refs(lad.ds, lad.train_refs + lad.held_refs)
+    prev_views = PreviousViews(lad.ds, lad.cameras, lad.hws, tc.max_image_pixels)
+    for frame_set, items, refs in (("train", lad.train_items, lad.train_refs),
+                                   ("heldout", lad.held_items, lad.held_refs)):
+        if items:
+            _floor_rows(rows, lad, frame_set, items, refs,
+                        [prev_views.get(previous[(r.scene, r.frame_index)]) for r in refs])
+    return previous
 
-    # ---- (a) the ceiling
+
+def _stage_a(lad: _Ladder, rows: list, pictures: dict, stages: dict, log):
+    """(a) the ceiling: auto-decoding of the training frames. Returns its rendered depth at the training size."""
+    ad = lad.cfg.autodecode
+    log(f"(a) auto-decoding {len(lad.train_items)} frame(s): {ad.steps} steps at most, planes lr {ad.lr_planes:g}")
+    res = autodecode(lad.train_items, lad.fit_cfg, ad,
+                     on_step=lambda p: log(f"(a) step {p['step']}: PSNR {p['psnr']:.2f} dB ({p['seconds']:.0f} s)"))
+    preds = _render_autodecoded(res, lad.train_items, lad.hws, lad.train_hw)
+    _stage_rows(rows, "a", "train", lad.train_items, lad.train_refs, {k: v[0] for k, v in preds.items()}, lad.cameras,
+                lad.train_hw)
+    pictures["a"] = (lad.train_items[0], lad.train_refs[0], {k: (v[0][0], v[1][0]) for k, v in preds.items()})
+    stages["a"] = {"steps": res.steps, "seconds": res.seconds, "cpu_s": res.cpu_seconds,
+                   "cpu_s_per_step": res.cpu_s_per_step, "curve": res.curve, "converged": converged_note(res.curve),
+                   "config": dataclasses.asdict(ad)}
+    return ("a", preds[size_key(lad.train_hw)])
+
+
+def _stages_bc(lad: _Ladder, rows: list, pictures: dict, stages: dict, log):
+    """(b), (c): the autoencoder (trained here, or --run) on the training and the held-out frames. Returns
+    its rendered depth on the training frames (None without stage b)."""
+    run = lad.run
+    if run is None:
+        run_dir, cost = _fit_autoencoder(lad.cfg, lad.fit_cfg, lad.fit_val, lad.train_scenes, log)
+        run = load_run(run_dir)
+    else:
+        cost = {"note": "an existing run (--run): its training cost is not measured here"}
+    model = run.model.eval()
     rendered_depth = None
-    if "a" in stages:
-        log(f"(a) auto-decoding {len(train_items)} frame(s): {cfg.autodecode.steps} steps at most, planes lr "
-            f"{cfg.autodecode.lr_planes:g}")
-        res = autodecode(train_items, fit_cfg, cfg.autodecode,
-                         on_step=lambda p: log(f"(a) step {p['step']}: PSNR {p['psnr']:.2f} dB ({p['seconds']:.0f} s)"))
-        preds = _render_autodecoded(res, train_items, hws, train_hw)
-        _score(rows, "a", "train", train_items, train_refs, {k: v[0] for k, v in preds.items()}, cameras, train_hw)
-        rendered_depth = ("a", preds[size_key(train_hw)])
-        pictures["a"] = (train_items[0], train_refs[0], {k: (v[0][0], v[1][0]) for k, v in preds.items()})
-        result["stages"]["a"] = {"steps": res.steps, "seconds": res.seconds, "cpu_s": res.cpu_seconds,
-                                 "cpu_s_per_step": res.cpu_s_per_step, "curve": res.curve,
-                                 "converged": converged_note(res.curve),
-                                 "config": dataclasses.asdict(cfg.autodecode)}
+    for st, frame_set, items, refs in (("b", "train", lad.train_items, lad.train_refs),
+                                       ("c", "heldout", lad.held_items, lad.held_refs)):
+        if st not in lad.cfg.stages or not items:
+            continue
+        preds = _render_model(model, items, lad.hws, lad.train_hw)
+        _stage_rows(rows, st, frame_set, items, refs, {k: v[0] for k, v in preds.items()}, lad.cameras, lad.train_hw)
+        pictures[st] = (items[0], refs[0], {k: (v[0][0], v[1][0]) for k, v in preds.items()})
+        if st == "b":
+            rendered_depth = ("b", preds[size_key(lad.train_hw)])
+    stages["b"] = {"run": str(run.path.parent), "steps": run.step, "cost": cost,
+                   "train_curve": _train_curve(run.path.parent)}
+    return rendered_depth
 
-    # ---- (b), (c) the autoencoder
-    if any(s in stages for s in ("b", "c")):
-        if run is None:
-            run_dir, cost = _fit_autoencoder(cfg, fit_cfg, fit_val, train_scenes, log)
-            run = load_run(run_dir)
-        else:
-            cost = {"note": "an existing run (--run): its training cost is not measured here"}
-        model = run.model.eval()
-        for st, frame_set, items, refs in (("b", "train", train_items, train_refs),
-                                           ("c", "heldout", held_items, held_refs)):
-            if st not in stages or not items:
-                continue
-            preds = _render_model(model, items, hws, train_hw)
-            _score(rows, st, frame_set, items, refs, {k: v[0] for k, v in preds.items()}, cameras, train_hw)
-            pictures[st] = (items[0], refs[0], {k: (v[0][0], v[1][0]) for k, v in preds.items()})
-            if rendered_depth is None and st == "b":
-                rendered_depth = ("b", preds[size_key(train_hw)])
-        result["stages"]["b"] = {"run": str(run.path.parent), "steps": run.step, "cost": cost,
-                                 "train_curve": _train_curve(run.path.parent)}
 
-    # ---- where the content lies (training frames, training size)
-    foot = {}
-    labels = any(bool((it["depth"] > 0).any()) for it in train_items)
+def _footprint(lad: _Ladder, rendered_depth) -> dict:
+    """Where the content lies (training frames, training size): from depth labels, else a stage's rendering."""
+    mc = lad.fit_cfg.model
+    labels = any(bool((it["depth"] > 0).any()) for it in lad.train_items)
     # LiDAR labels (the only depth a source describes in its manifest record) are sparse: a pixel without a
     # point is unknown, not sky, so their shares are of the labelled pixels.
-    sparse = labels and bool(ds.manifest.get("source", {}).get("depth"))
+    sparse = labels and bool(lad.ds.manifest.get("source", {}).get("depth"))
     source = (("LiDAR depth labels, shares of the labelled pixels (no LiDAR return from the sky)" if sparse
                else "depth labels") if labels else
               (f"rendered depth of stage ({rendered_depth[0]}), surface where opacity >= 0.5" if rendered_depth else None))
+    foot = {}
     if source:
-        for k, c in enumerate(cameras):
+        for k, c in enumerate(lad.cameras):
             per = []
-            for fi, it in enumerate(train_items):
+            for fi, it in enumerate(lad.train_items):
                 if labels:
                     d = it["depth"][k].numpy()
                 else:
                     depth = rendered_depth[1][1][fi, k].numpy()
                     ok = (rendered_depth[1][2][fi, k].numpy() >= 0.5) if len(rendered_depth[1]) > 2 else depth > 0
                     d = np.where(ok, depth, 0.0)
-                per.append(footprint_statistics(d, it["K"][k].numpy(), it["T_ego_cam"][k].numpy(), grid,
+                per.append(footprint_statistics(d, it["K"][k].numpy(), it["T_ego_cam"][k].numpy(), mc.grid_spec(),
                                                 mc.render.n_samples, mc.render.near, labelled_only=sparse))
             foot[c] = _mean_stats(per)
-    result["footprint"] = {"source": source, "cameras": foot}
+    return {"source": source, "cameras": foot}
 
-    summary = summarise(rows, cameras)
+
+def _summary_fields(lad: _Ladder, summary_: list[dict], rows: list[dict], previous: dict) -> dict:
+    """capacity.json's summary, losses and what names the ladder's inputs."""
+    cfg, mc, cameras, hws, floats = lad.cfg, lad.fit_cfg.model, lad.cameras, lad.hws, lad.floats
     losses = {}
     for hw in hws:
         key = size_key(hw)
-        a, b, c = (_entry(summary, fs, key, st) for fs, st in (("train", "a"), ("train", "b"), ("heldout", "c")))
+        a, b, c = (_entry(summary_, fs, key, st) for fs, st in (("train", "a"), ("train", "b"), ("heldout", "c")))
         losses[key] = {"amortisation_db": a["psnr_mean"] - b["psnr_mean"] if a and b else None,
                        "generalisation_db": b["psnr_mean"] - c["psnr_mean"] if b and c else None}
-    image_floats = {size_key(hw): len(cameras) * 3 * hw[0] * hw[1] for hw in hws}
-    result.update({
+    grid = mc.grid_spec()
+    return {
         "data": str(cfg.data), "manifest_sha256": manifest_hash(Path(cfg.data)), "preset": cfg.preset,
-        "overrides": list(cfg.overrides), "fit_config": fit_config_to_dict(fit_cfg),
-        "train_scenes": train_scenes, "heldout_scenes": heldout_scenes,
-        "train_frames": [[r.scene, r.frame_index] for r in train_refs],
-        "heldout_frames": [[r.scene, r.frame_index] for r in held_refs],
+        "overrides": list(cfg.overrides), "fit_config": fit_config_to_dict(lad.fit_cfg),
+        "train_scenes": lad.train_scenes, "heldout_scenes": lad.heldout_scenes,
+        "train_frames": [[r.scene, r.frame_index] for r in lad.train_refs],
+        "heldout_frames": [[r.scene, r.frame_index] for r in lad.held_refs],
         "cameras": cameras, "resolutions": [size_key(h) for h in hws], "grid": list(grid.shape),
-        "feat_dim": mc.feat_dim, "triplane_floats": floats, "image_floats_per_frame": image_floats,
+        "feat_dim": mc.feat_dim, "triplane_floats": floats,
+        "image_floats_per_frame": {size_key(hw): len(cameras) * 3 * hw[0] * hw[1] for hw in hws},
         "tokens": _tokens(grid.shape, cfg.patch),
-        "equal_budget_exact": [size_key(hw) for hw in hws if floats >= len(cameras) * 3 * hw[0] * hw[1]],
+        "equal_budget_exact": [size_key(hw) for hw in hws if equal_budget_is_exact(floats, len(cameras), hw)],
         "previous_frame_rule": PREVIOUS_FRAME_RULE,
         "previous_frames": {f"{r.scene}/{r.frame_index}": (None if p is None else [p.scene, p.frame_index])
-                            for r in train_refs + held_refs for p in [previous[(r.scene, r.frame_index)]]},
-        "summary": summary, "losses": losses, "per_image": rows,
-        "machine": {**machine(), "loadavg_start": load0, "loadavg_end": os.getloadavg()},
-        "wall_s": time.perf_counter() - t_start,
-    })
-    return result, pictures
+                            for r in lad.train_refs + lad.held_refs for p in [previous[(r.scene, r.frame_index)]]},
+        "summary": summary_, "losses": losses, "per_image": rows,
+    }
 
 
 def _mean_stats(per: list[dict]) -> dict:
@@ -426,23 +468,72 @@ def _mean_stats(per: list[dict]) -> dict:
     return out
 
 
+
+
 # ------------------------------------------------------------------------------------------------ outputs
 
 
-def _fmt(v, digits=2) -> str:
-    if v is None or (isinstance(v, float) and (math.isnan(v))):
-        return "-"
-    return f"{v:.{digits}f}"
+def _cell(result: dict, frame_set: str, res: str, method: str) -> str:
+    e = _entry(result["summary"], frame_set, res, method)
+    if e is None and method == "equal_budget" and res in result.get("equal_budget_exact", ()):
+        return "exact: the triplane has as many floats as the images"
+    return "-" if e is None else (f"{number(e['psnr_mean'])} / {number(e['ssim_mean'], 3)}"
+                                  + (f" ({e['images']} img)" if method == "previous_frame" else ""))
+
+
+def _ladder_rows(result: dict) -> list[list[str]]:
+    """The ladder table's rows: stages (a), (b), (c), then the floors on each frame set."""
+    s, st, res = result["summary"], result["stages"], result["resolutions"]
+
+    def row(label, frame_set, method, steps="", cpu=""):
+        n = next((e["frame_count"] for e in s if e["frames"] == frame_set and e["method"] == method),
+                 next((e["frame_count"] for e in s if e["frames"] == frame_set), 0))  # an exact equal budget: no rows
+        return [label, f"{'train' if frame_set == 'train' else 'held out'} ({n})",
+                *[_cell(result, frame_set, r, method) for r in res], str(steps), cpu]
+
+    rows = []
+    if "a" in st:
+        rows.append(row(STAGE_NAMES["a"], "train", "a", st["a"]["steps"], number(st["a"]["cpu_s_per_step"], 3)))
+    if "b" in st:
+        rows.append(row(STAGE_NAMES["b"], "train", "b", st["b"]["steps"],
+                        number(st["b"]["cost"].get("cpu_s_per_step"), 3)))
+        if any(e["method"] == "c" for e in s):
+            rows.append(row(STAGE_NAMES["c"], "heldout", "c"))
+    exact = bool(result.get("equal_budget_exact"))
+    for frame_set in ("train", "heldout"):
+        for f in FLOORS:
+            if any(e["frames"] == frame_set and e["method"] == f for e in s) or (
+                    f == "equal_budget" and exact and any(e["frames"] == frame_set for e in s)):
+                rows.append(row(FLOOR_NAMES[f], frame_set, f))
+    return rows
+
+
+def _camera_table(result: dict) -> str:
+    s, st, res = result["summary"], result["stages"], result["resolutions"]
+    cols = [(m, r) for m in ("a", "b", "c") if m in st or (m == "c" and "b" in st) for r in res]
+    rows = []
+    for cam in result["cameras"]:
+        cells = []
+        for m, r in cols:
+            e = _entry(s, "heldout" if m == "c" else "train", r, m)
+            cells.append(number(e["per_camera"].get(cam, {}).get("psnr_mean")) if e else "-")
+        rows.append([printable(cam), *cells])
+    return markdown_table(["camera", *[f"{m} {r}" for m, r in cols]], rows)
+
+
+def _footprint_table(result: dict) -> str:
+    rows = []
+    for cam, f in result["footprint"]["cameras"].items():
+        mids = [b["pixels_per_cell"] for b in f["bins"] if b["lo_m"] in (5.0, 10.0) and b["pixels_per_cell"]]
+        rows.append([printable(cam), *[f"{number(f['shares'][k] * 100, 1)}%" for k in ("inner", "outer", "beyond")],
+                     number(float(np.mean(mids)) if mids else None, 1), f"{number(f['labelled'] * 100, 1)}%"])
+    return markdown_table(["camera", "inner cells", "outer cells", "beyond the grid", "pixels per cell at 5-20 m",
+                           "labelled"], rows)
 
 
 def markdown(result: dict) -> str:
     """capacity.md: the ladder table, the losses, per camera PSNR, where the content lies."""
-    from tritool.errors import printable
-
-    s = result["summary"]
-    res = result["resolutions"]
-    st = result["stages"]
-    tok = result["tokens"]
+    res, st, tok = result["resolutions"], result["stages"], result["tokens"]
     lines = [f"# Capacity ladder: {printable(result['data'])}", "",
              f"preset `{printable(result['preset'])}`" + (f" with `{' '.join(printable(o) for o in result['overrides'])}`"
                                                           if result["overrides"] else "")
@@ -452,67 +543,22 @@ def markdown(result: dict) -> str:
              + f"); tokens per frame at patch {','.join(map(str, tok['patch']))}: {tok['per_frame']}.", "",
              f"trained scenes {', '.join(map(printable, result['train_scenes']))}; frames (a), (b): "
              f"{', '.join(f'{printable(a)}/{b}' for a, b in result['train_frames'])}; held out (c): "
-             f"{', '.join(f'{printable(a)}/{b}' for a, b in result['heldout_frames']) or '-'}.", ""]
-    head = "| stage | frames | " + " | ".join(f"{r} PSNR / SSIM" for r in res) + " | steps | CPU-s/step |"
-    lines += [head, "|" + "---|" * (4 + len(res))]
-
-    def row(label, frame_set, method, steps="", cpu=""):
-        cells = []
-        for r in res:
-            e = _entry(s, frame_set, r, method)
-            if e is None and method == "equal_budget" and r in result.get("equal_budget_exact", ()):
-                cells.append("exact: the triplane has as many floats as the images")
-                continue
-            cells.append("-" if e is None else f"{_fmt(e['psnr_mean'])} / {_fmt(e['ssim_mean'], 3)}"
-                         + (f" ({e['images']} img)" if method == "previous_frame" else ""))
-        n = next((e["frame_count"] for e in s if e["frames"] == frame_set and e["method"] == method),
-                 next((e["frame_count"] for e in s if e["frames"] == frame_set), 0))  # an exact equal budget: no rows
-        return f"| {label} | {'train' if frame_set == 'train' else 'held out'} ({n}) | " + " | ".join(cells) + \
-            f" | {steps} | {cpu} |"
-
-    if "a" in st:
-        lines.append(row(STAGE_NAMES["a"], "train", "a", st["a"]["steps"], _fmt(st["a"]["cpu_s_per_step"], 3)))
-    if "b" in st:
-        cost = st["b"]["cost"]
-        lines.append(row(STAGE_NAMES["b"], "train", "b", st["b"]["steps"], _fmt(cost.get("cpu_s_per_step"), 3)))
-        if any(e["method"] == "c" for e in s):
-            lines.append(row(STAGE_NAMES["c"], "heldout", "c"))
-    exact = bool(result.get("equal_budget_exact"))
-    for frame_set in ("train", "heldout"):
-        for f in FLOORS:
-            if any(e["frames"] == frame_set and e["method"] == f for e in s) or (
-                    f == "equal_budget" and exact and any(e["frames"] == frame_set for e in s)):
-                lines.append(row(FLOOR_NAMES[f], frame_set, f))
-    lines.append("")
+             f"{', '.join(f'{printable(a)}/{b}' for a, b in result['heldout_frames']) or '-'}.", "",
+             markdown_table(["stage", "frames", *[f"{r} PSNR / SSIM" for r in res], "steps", "CPU-s/step"],
+                            _ladder_rows(result)), ""]
     for r in res:
         lo = result["losses"][r]
-        lines.append(f"- {r}: amortisation loss (a - b) {_fmt(lo['amortisation_db'])} dB, generalisation loss "
-                     f"(b - c) {_fmt(lo['generalisation_db'])} dB")
+        lines.append(f"- {r}: amortisation loss (a - b) {number(lo['amortisation_db'])} dB, generalisation loss "
+                     f"(b - c) {number(lo['generalisation_db'])} dB")
     if "a" in st:
         c = st["a"]["converged"]
-        lines.append(f"- (a) gained {_fmt(c['gain_db_last'])} dB over its last {c['over_steps']} steps "
+        lines.append(f"- (a) gained {number(c['gain_db_last'])} dB over its last {c['over_steps']} steps "
                      "(a bounded run: a lower bound of the ceiling)")
-    lines += ["", "Per camera PSNR (dB):", "",
-              "| camera | " + " | ".join(f"{m} {r}" for m in ("a", "b", "c") if m in st or (m == "c" and "b" in st)
-                                        for r in res) + " |"]
-    cols = [(m, r) for m in ("a", "b", "c") if m in st or (m == "c" and "b" in st) for r in res]
-    lines.append("|" + "---|" * (1 + len(cols)))
-    for cam in result["cameras"]:
-        cells = []
-        for m, r in cols:
-            e = _entry(s, "heldout" if m == "c" else "train", r, m)
-            cells.append(_fmt(e["per_camera"].get(cam, {}).get("psnr_mean")) if e else "-")
-        lines.append(f"| {printable(cam)} | " + " | ".join(cells) + " |")
+    lines += ["", "Per camera PSNR (dB):", "", _camera_table(result)]
     fp = result["footprint"]
     if fp["source"]:
-        lines += ["", f"Where the content lies ({fp['source']}; training frames at {res[0]}): share of pixels",
-                  "", "| camera | inner cells | outer cells | beyond the grid | pixels per cell at 5-20 m | labelled |",
-                  "|---|---|---|---|---|---|"]
-        for cam, f in fp["cameras"].items():
-            mids = [b["pixels_per_cell"] for b in f["bins"] if b["lo_m"] in (5.0, 10.0) and b["pixels_per_cell"]]
-            lines.append(f"| {printable(cam)} | {_fmt(f['shares']['inner'] * 100, 1)}% | "
-                         f"{_fmt(f['shares']['outer'] * 100, 1)}% | {_fmt(f['shares']['beyond'] * 100, 1)}% | "
-                         f"{_fmt(float(np.mean(mids)) if mids else None, 1)} | {_fmt(f['labelled'] * 100, 1)}% |")
+        lines += ["", f"Where the content lies ({fp['source']}; training frames at {res[0]}): share of pixels", "",
+                  _footprint_table(result)]
     return "\n".join(lines) + "\n"
 
 

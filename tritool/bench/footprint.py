@@ -1,4 +1,5 @@
-"""Where a camera's content lies relative to the triplane grid, and what one pixel gets there (issue 21.2).
+"""Where a camera's content lies relative to the triplane grid, and what one pixel gets there (the capacity
+ladder's footprint analysis: a question about the grid, answered with the renderer's sampler, not part of it).
 
 For every pixel with a surface depth (a depth label, or a rendered depth where a set has none):
 - region: `inner` (inside the box, every axis in its finest segment: the paper's inner cells), `outer`
