@@ -38,6 +38,8 @@ import torch
 
 from tritool.bench.harness import machine, time_median
 from tritool.errors import TritoolError
+from tritool.metrics.tables import interval, number
+from tritool.metrics.tables import markdown_table as markdown
 from tritool.policy.anchor_scores import HORIZONS_S, anchor_metrics, group_summary, paired_summary
 from tritool.policy.training import PolicyConfig
 from tritool.policy.variants import default_variants, get_variant, sensor_tokens
@@ -297,15 +299,6 @@ class _StageClock:
 
 
 def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print) -> dict:
-    from tritool.bench.policy_data import (encode_anchors, ensure_autoencoder, ensure_planning_data, ensure_shards,
-                                           fingerprint)
-    from tritool.synthetic.planning import PlanningDataConfig
-    from tritool.synthetic.scenarios import EGO_FOOTPRINT
-    from tritool.engine.config import fit_config_to_dict
-    from tritool.policy.samples import Samples
-    from tritool.policy.trajectory_tokens import TrajectoryTokenizer
-    from tritool.policy.variants import build_policy
-
     for v in cfg.variants:
         sensor_tokens(get_variant(v), cfg.grid, len(cfg.cameras))  # bad names / patch sizes fail before any work
     if cfg.anchor_stride < 1 or cfg.policy.steps < 1 or cfg.policy.batch < 1:
@@ -315,9 +308,56 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     t_start = time.perf_counter()
     stages: dict = {}
     clock = _StageClock(stages)
+    data = _prepare(cfg, clock, log)
+    samples = data["samples"]
+    te = samples.idx["test"].numpy()
+    groups = scenario_groups(samples, te)
+    refs = _references(samples, te, data["tokenizer"])
+
+    clock.start()
+    outcomes = _train_policies(cfg, data, groups, log)
+    clock.stop("policies")
+    results, models = _variant_results(cfg, samples, outcomes, refs, samples.scene[te], groups)
+    references = {name: {"summary": group_summary(m, samples.scene[te], groups, None, cfg.bootstrap_draws)}
+                  for name, m in refs.items()}
+
+    clock.start()
+    timing = time_variants(models, data["doc"], samples, cfg)
+    for name in results:
+        results[name]["timing"] = timing[name]
+    clock.stop("timing")
+    usage = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    counts = {g: int(m.sum()) for g, m in groups.items()}
+    return {
+        "benchmark": "policy",
+        "config": cfg.to_dict(),
+        "machine": machine(),
+        "scenes": {**data["splits"], "scenario_of": {s["name"]: s["scenario"] for s in data["scen"]["scenes"]},
+                   "autoencoder_trained_on": json.loads((data["run"] / "config.json").read_text()).get("train_scenes")},
+        "anchors": {k: int(len(v)) for k, v in samples.idx.items()} | {"scored_by_group": counts},
+        "paths": {"data": str(data["data_dir"]), "shards": str(data["shards"]), "autoencoder": str(data["ckpt"]),
+                  "anchors": str(data["anchors_path"])},
+        "definitions": _definitions(cfg),
+        "references": references,
+        "variants": results,
+        "stages_s": stages,
+        "wall_s": time.perf_counter() - t_start,
+        "cpu_s": sum(u.ru_utime + u.ru_stime for u in usage),
+    }
+
+
+def _prepare(cfg: PolicyBenchConfig, clock: "_StageClock", log) -> dict:
+    """The cached stages (bench/policy_data.py): planning scenes -> shards -> autoencoder -> encoded anchors,
+    and the anchors as samples."""
+    from tritool.bench.policy_data import (encode_anchors, ensure_autoencoder, ensure_planning_data, ensure_shards,
+                                           fingerprint)
+    from tritool.engine.config import fit_config_to_dict
+    from tritool.policy.samples import Samples
+    from tritool.policy.trajectory_tokens import TrajectoryTokenizer
+    from tritool.synthetic.planning import PlanningDataConfig
+
     work = Path(cfg.work)
     work.mkdir(parents=True, exist_ok=True)
-
     clock.start()
     pcfg = PlanningDataConfig(scenes=cfg.scenes, seed=cfg.data_seed, frames=cfg.frames, image_hw=tuple(cfg.image_hw),
                               cameras=tuple(cfg.cameras), depth=cfg.ae_depth > 0, anchor_stride=cfg.anchor_stride,
@@ -344,25 +384,31 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
     doc = encode_anchors(ckpt, shards, scen["scenes"], anchors_path, log, lift_state=lift)
     doc = {**doc, "shards": str(shards)}
     clock.stop("encode")
-
     tokenizer = TrajectoryTokenizer()
-    samples = Samples(doc, splits, tokenizer)
-    traj_tokens = samples.tokens.numpy()  # encoded once, shared with the policy jobs
-    te = samples.idx["test"].numpy()
-    scenes_te = samples.scene[te]
-    groups = scenario_groups(samples, te)
-    draws = cfg.bootstrap_draws
+    return {"data_dir": data_dir, "scen": scen, "splits": splits, "shards": shards, "run": run, "ckpt": ckpt,
+            "anchors_path": anchors_path, "doc": doc, "tokenizer": tokenizer,
+            "samples": Samples(doc, splits, tokenizer)}
 
-    # learning-free references and the two sanity floors: the true future itself, and its trajectory tokens decoded
+
+def _references(samples, te: np.ndarray, tokenizer) -> dict:
+    """Per-anchor metrics of the learning-free references and the two sanity floors: the true future itself,
+    and its trajectory tokens decoded."""
+    from tritool.synthetic.scenarios import EGO_FOOTPRINT
+
     refs = {name: score(samples, p, EGO_FOOTPRINT) for name, p in reference_predictions(samples).items()}
-    truth = score(samples, {"greedy": samples.future[te]}, EGO_FOOTPRINT)
-    floor = score(samples, {"greedy": tokenizer.decode(samples.tokens[te].numpy(), samples.v0[te])}, EGO_FOOTPRINT)
+    refs["truth"] = score(samples, {"greedy": samples.future[te]}, EGO_FOOTPRINT)
+    refs["trajectory-tokens"] = score(samples, {"greedy": tokenizer.decode(samples.tokens[te].numpy(), samples.v0[te])},
+                                      EGO_FOOTPRINT)
+    return refs
 
-    clock.start()
+
+def _train_policies(cfg: PolicyBenchConfig, data: dict, groups: dict, log) -> dict:
+    """Every (variant, seed) trained and scored in the job pool; (name, seed) -> its outcome."""
     job_cfg = cfg.to_dict()
     if cfg.threads is None and _pool_size(cfg.policy_workers) > 1:
         job_cfg["threads"] = 1  # one thread per worker: more would oversubscribe the cores the pool already fills
-    jobs = [(str(anchors_path), splits, traj_tokens, job_cfg, name, seed, seed == cfg.seeds[0])
+    traj_tokens = data["samples"].tokens.numpy()  # encoded once, shared with the policy jobs
+    jobs = [(str(data["anchors_path"]), data["splits"], traj_tokens, job_cfg, name, seed, seed == cfg.seeds[0])
             for name in cfg.variants for seed in cfg.seeds]
     outcomes = {}
     for res in _run_jobs(jobs, cfg.policy_workers):
@@ -372,11 +418,15 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
         log(f"policy {res['name']} seed {res['seed']}: loss {info['first_loss']:.2f} -> {info['final_loss']:.2f} in "
             f"{info['train_s']:.0f} s (kept step {info['best_step']}); held-out vision ADE@5s "
             f"{m['ade@5s'][vis].mean():.2f} m, collisions {100 * m['collision'][vis].mean():.0f}%")
-    clock.stop("policies")
+    return outcomes
 
-    per_anchor = {}
-    results: dict = {}
-    models: dict = {}
+
+def _variant_results(cfg: PolicyBenchConfig, samples, outcomes: dict, refs: dict, scenes_te, groups: dict):
+    """(variant -> its summary, seeds, parameters and paired differences; variant -> its first seed's model)."""
+    from tritool.policy.variants import build_policy
+
+    draws = cfg.bootstrap_draws
+    per_anchor, results, models = {}, {}, {}
     for name in cfg.variants:
         per_seed = [outcomes[(name, s)]["metrics"] for s in cfg.seeds]
         per_anchor[name] = {k: np.mean([m[k] for m in per_seed], axis=0) for k in per_seed[0]}
@@ -398,57 +448,38 @@ def run_policy_bench(cfg: PolicyBenchConfig, log: Callable[[str], None] = print)
         for other in REFERENCES:
             paired[other] = paired_summary(per_anchor[name], refs[other], scenes_te, groups, PAIRED, draws)
         results[name]["paired"] = paired
-    references = {name: {"summary": group_summary(m, scenes_te, groups, None, draws)} for name, m in refs.items()}
-    references["truth"] = {"summary": group_summary(truth, scenes_te, groups, None, draws)}
-    references["trajectory-tokens"] = {"summary": group_summary(floor, scenes_te, groups, None, draws)}
+    return results, models
 
-    clock.start()
-    timing = time_variants(models, doc, samples, cfg)
-    for name in results:
-        results[name]["timing"] = timing[name]
-    clock.stop("timing")
-    usage = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    counts = {g: int(m.sum()) for g, m in groups.items()}
+
+def _definitions(cfg: PolicyBenchConfig) -> dict:
+    from tritool.synthetic.scenarios import EGO_FOOTPRINT
+
     return {
-        "benchmark": "policy",
-        "config": cfg.to_dict(),
-        "machine": machine(),
-        "scenes": {**splits, "scenario_of": {s["name"]: s["scenario"] for s in scen["scenes"]},
-                   "autoencoder_trained_on": json.loads((run / "config.json").read_text()).get("train_scenes")},
-        "anchors": {k: int(len(v)) for k, v in samples.idx.items()} | {"scored_by_group": counts},
-        "paths": {"data": str(data_dir), "shards": str(shards), "autoencoder": str(ckpt), "anchors": str(anchors_path)},
-        "definitions": {
-            "ade@T / fde@T": "greedy (argmax) trajectory: mean / final L2 over the 10 Hz waypoints up to T (m)",
-            "minade@T": f"best of K={cfg.policy.samples} trajectories sampled token by token (temperature "
-                        f"{cfg.policy.temperature}), per horizon (m)",
-            "collision": "share of anchors whose greedy trajectory's swept ego footprint "
-                         f"{list(EGO_FOOTPRINT)} (front, rear, width m) hits the lead car or barrier within 5 s",
-            "nll": "teacher-forced cross-entropy of the true trajectory tokens (nats per token)",
-            "interval": f"95% scene-level bootstrap ({draws} draws) over the held-out scenes, seeds averaged per "
-                        "anchor first; seed_std: std of the group mean over seeds",
-            "paired": "variant minus the other on the same anchors, scene-bootstrap 95% interval (negative: the "
-                      "variant is better for errors, collisions and nll)",
-            "references": "constant-velocity: last past step repeated; nearest-past: the future of the training "
-                          "anchor with the nearest past (L2 over the past waypoints); nearest-past-hedge: its minADE "
-                          "takes the nearest-past future within each of the 6 groups (scenarios, obstacle split by "
-                          "stop / lane change); truth: the true future; trajectory-tokens: its tokens decoded",
-            "tokens": f"sensor tokens per timestep ({len(cfg.cameras)} cameras); the decoder also reads 1 past token",
-            "params": "trainable parameters: sensor (input layer, queries, fine-tuned lifting), slots (per-token "
-                      "embeddings), mixer (the same for every sensor variant), decoder (past MLP, decoder, head)",
-            "ms/step": "tokenizer (encoder + lifting or pooling + the sensor path to the decoder) + prefill, batch 1",
-            "vision": "curve_left, curve_right, lead_brake, obstacle scenes",
-        },
-        "references": references,
-        "variants": results,
-        "stages_s": stages,
-        "wall_s": time.perf_counter() - t_start,
-        "cpu_s": sum(u.ru_utime + u.ru_stime for u in usage),
+        "ade@T / fde@T": "greedy (argmax) trajectory: mean / final L2 over the 10 Hz waypoints up to T (m)",
+        "minade@T": f"best of K={cfg.policy.samples} trajectories sampled token by token (temperature "
+                    f"{cfg.policy.temperature}), per horizon (m)",
+        "collision": "share of anchors whose greedy trajectory's swept ego footprint "
+                     f"{list(EGO_FOOTPRINT)} (front, rear, width m) hits the lead car or barrier within 5 s",
+        "nll": "teacher-forced cross-entropy of the true trajectory tokens (nats per token)",
+        "interval": f"95% scene-level bootstrap ({cfg.bootstrap_draws} draws) over the held-out scenes, seeds averaged "
+                    "per anchor first; seed_std: std of the group mean over seeds",
+        "paired": "variant minus the other on the same anchors, scene-bootstrap 95% interval (negative: the "
+                  "variant is better for errors, collisions and nll)",
+        "references": "constant-velocity: last past step repeated; nearest-past: the future of the training "
+                      "anchor with the nearest past (L2 over the past waypoints); nearest-past-hedge: its minADE "
+                      "takes the nearest-past future within each of the 6 groups (scenarios, obstacle split by "
+                      "stop / lane change); truth: the true future; trajectory-tokens: its tokens decoded",
+        "tokens": f"sensor tokens per timestep ({len(cfg.cameras)} cameras); the decoder also reads 1 past token",
+        "params": "trainable parameters: sensor (input layer, queries, fine-tuned lifting), slots (per-token "
+                  "embeddings), mixer (the same for every sensor variant), decoder (past MLP, decoder, head)",
+        "ms/step": "tokenizer (encoder + lifting or pooling + the sensor path to the decoder) + prefill, batch 1",
+        "vision": "curve_left, curve_right, lead_brake, obstacle scenes",
     }
 
 
 # ----------------------------------------------------------------------------------------- reporting
 def _ci(m: dict, scale: float = 1.0, digits: int = 2) -> str:
-    return f"{scale * m['mean']:.{digits}f} [{scale * m['lo']:.{digits}f}, {scale * m['hi']:.{digits}f}]"
+    return interval(m, scale, digits)
 
 
 COMPACT = (0, 1, 5, 7, 9, 10, 12)  # the terminal's columns: variant, tokens, ADE@5s, collisions, minADE, vs past, ms
@@ -485,7 +516,7 @@ def _rows(result: dict, group: str) -> list[list[str]]:
 
         def delta(other):
             d = pair.get(other, {}).get(group, {}).get("ade@5s")
-            return f"{d['mean']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}]" if d else "-"
+            return interval(d, signed=True) if d else "-"
 
         ms = f"{tm['total_ms']:.1f}" + (f" ({tm['ratio_vs_patch']:.2f})" if tm.get("ratio_vs_patch") else "") \
             if "total_ms" in tm else "-"
@@ -497,10 +528,7 @@ def _rows(result: dict, group: str) -> list[list[str]]:
 
 
 def markdown_table(result: dict, group: str = "vision") -> str:
-    head = table_header(result)
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(r) + " |" for r in table_rows(result, group)]
-    return "\n".join(lines)
+    return markdown(table_header(result), table_rows(result, group))
 
 
 def scenario_table(result: dict, metric: str = "ade@5s") -> str:
@@ -508,14 +536,11 @@ def scenario_table(result: dict, metric: str = "ade@5s") -> str:
     from tritool.synthetic.scenarios import PLANNING_SCENARIOS
 
     cols = ["all", "vision", *PLANNING_SCENARIOS]
-    lines = ["| " + " | ".join([metric, *cols]) + " |", "|" + "---|" * (len(cols) + 1)]
     entries = [(f"*{n}*", r) for n, r in result["references"].items()] + list(result["variants"].items())
-    for name, r in entries:
-        s = r["summary"]
-        scale = 100 if metric == "collision" else 1
-        lines.append("| " + " | ".join([name] + [f"{scale * s[c][metric]['mean']:.2f}" if c in s and metric in s[c]
-                                                 else "-" for c in cols]) + " |")
-    return "\n".join(lines)
+    scale = 100 if metric == "collision" else 1
+    return markdown([metric, *cols], [[name] + [number(scale * r["summary"][c][metric]["mean"])
+                                                if c in r["summary"] and metric in r["summary"][c] else "-"
+                                                for c in cols] for name, r in entries])
 
 
 def figure(result: dict, path) -> None:
