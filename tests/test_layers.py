@@ -67,7 +67,6 @@ def _long_functions(folder):
                     yield f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({lines} lines)"
 
 
-@pytest.mark.xfail(reason="splitting in progress", strict=True)
 @pytest.mark.parametrize("folder", ORCHESTRATORS)
 def test_orchestrating_functions_stay_short(folder):
     assert list(_long_functions(folder)) == []

@@ -109,9 +109,7 @@ def autodecode(frames: list[dict], cfg: FitConfig, ad: AutodecodeConfig,
                on_step: Callable[[dict], None] | None = None, clock: Callable[[], float] = time.perf_counter
                ) -> AutodecodeResult:
     """Fit FramePlanes + a fresh renderer of cfg.model to `frames` (see the module docstring)."""
-    from tritool.engine.train import (BUDGET_PROBE_STEPS, DistInfo, StepBatchSampler, _loss, lr_at, planned_steps,
-                                      step_generator)
-    from tritool.model.render.rays import select_rays
+    from tritool.engine.train import BUDGET_PROBE_STEPS, DistInfo, StepBatchSampler, planned_steps
     from tritool.model.losses import ReconstructionLoss
     from tritool.model.render import Renderer
 
@@ -161,24 +159,10 @@ def autodecode(frames: list[dict], cfg: FitConfig, ad: AutodecodeConfig,
     renderer.train()
     while step < tc.steps:
         idx = sampler.indices_for_step(step)
-        g = step_generator(ad.seed, step, 0)
-        torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=g)))
         batch = {"images": images[idx], "K": Ks[idx], "T_ego_cam": Ts[idx]}
-        origins, dirs, target, _, n_rand = select_rays(batch, tc.rays_per_step, tc.lpips_patches, tc.patch_size,
-                                                        tc.patch_stride, g)
-        factor = lr_at(step, tc) / tc.lr
-        for group in optimizer.param_groups:
-            group["lr"] = group["base"] * factor
-        out = renderer(planes(idx), origins, dirs)
-        loss, _ = _loss(loss_fn, out, target, None, n_rand, tc)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(renderer.parameters(), tc.grad_clip)
-        optimizer.step()
+        psnr = _train_step(renderer, planes, optimizer, loss_fn, batch, idx, tc, ad.seed, step)
         step += 1
-        with torch.no_grad():
-            mse = torch.mean((out["rgb"][:, :n_rand] - target[:, :n_rand]) ** 2)
-        recent = (recent + [float(-10 * torch.log10(mse.clamp_min(1e-10)))])[-20:]
+        recent = (recent + [psnr])[-20:]
         if ad.time_budget_s:
             elapsed = t_run + clock() - t_mark
             if step == max(1, BUDGET_PROBE_STEPS // 2):
@@ -192,6 +176,29 @@ def autodecode(frames: list[dict], cfg: FitConfig, ad: AutodecodeConfig,
             evaluate(step, float(np.mean(recent)))
     return AutodecodeResult(planes=planes, renderer=renderer, curve=curve, steps=step, seconds=t_run,
                             cpu_seconds=cpu_steps)
+
+
+def _train_step(renderer, planes, optimizer, loss_fn, batch: dict, idx: list[int], tc, seed: int, step: int) -> float:
+    """One step of fit's kind on the planes of frames `idx` and the renderer; its training-ray PSNR."""
+    from tritool.engine.train import _loss, lr_at, step_generator
+    from tritool.model.render.rays import select_rays
+
+    g = step_generator(seed, step, 0)
+    torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=g)))
+    origins, dirs, target, _, n_rand = select_rays(batch, tc.rays_per_step, tc.lpips_patches, tc.patch_size,
+                                                    tc.patch_stride, g)
+    factor = lr_at(step, tc) / tc.lr
+    for group in optimizer.param_groups:
+        group["lr"] = group["base"] * factor
+    out = renderer(planes(idx), origins, dirs)
+    loss, _ = _loss(loss_fn, out, target, None, n_rand, tc)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(renderer.parameters(), tc.grad_clip)
+    optimizer.step()
+    with torch.no_grad():
+        mse = torch.mean((out["rgb"][:, :n_rand] - target[:, :n_rand]) ** 2)
+    return float(-10 * torch.log10(mse.clamp_min(1e-10)))
 
 
 def converged_note(curve: list[dict], last_fraction: float = 0.2) -> dict:

@@ -23,7 +23,7 @@ import math
 import os
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -214,189 +214,256 @@ def fit(data: Path, run_dir: Path, cfg: FitConfig, resume: bool = False,
         torch.set_num_threads(threads_before)
 
 
-def _fit(data, run_dir, cfg, resume, on_step, device, on_event, clock) -> dict:
-    from tritool.data.frame_shards import ShardSet
-    from tritool.model.losses import ReconstructionLoss
+@dataclass
+class _Fit:
+    """One fit process's state, shared by its phases: where it starts (a new run, or a resumed one), its
+    set-up (data, model, optimizer, loader), the loop, and what it saves at the end."""
 
+    data: Path
+    run_dir: Path
+    cfg: FitConfig
+    d: DistInfo
+    dev: torch.device
+    resume: bool
+    clock: Callable[[], float]
+    start: int = 0
+    step: int = 0
+    state: dict | None = None  # the checkpoint resumed from
+    elapsed0: float = 0.0  # training seconds before this process
+    saved_cameras: list[str] | None = None
+    budget: TimeBudget | None = None
+    train_scenes: list[str] | None = None
+    heldout: list[str] | None = None
+    threads: ThreadChoice | None = None
+    first_choice: dict | None = None  # the thread record of the run's first process (a resume keeps it)
+    n_threads: int = 1
+    run: dict = field(default_factory=dict)  # the run's facts, saved with its config
+    model: object = None
+    optimizer: object = None
+    net: object = None
+    loss_fn: object = None
+    loader: object = None
+    last: dict = field(default_factory=dict)
+    stop_reason: str | None = None
+    t_loop0: float = 0.0
+    created_dir: bool = False
+    wrote_config: bool = False
+
+
+def _fit(data, run_dir, cfg, resume, on_step, device, on_event, clock) -> dict:
     d = init_distributed()
-    run_dir = Path(run_dir)
-    dev = torch.device(device or (f"cuda:{d.local_rank}" if torch.cuda.is_available() else "cpu"))
+    f = _Fit(data, Path(run_dir), cfg, d,
+             torch.device(device or (f"cuda:{d.local_rank}" if torch.cuda.is_available() else "cpu")), resume, clock)
     if not resume:
         check_new_run(cfg)
-    check_run_dir(run_dir, resume)
+    check_run_dir(f.run_dir, resume)
     if d.world > 1:
         dist.barrier()  # every rank has looked at --out before rank 0 writes into it
-
-    start, state, elapsed0, saved_cameras, budget = 0, None, 0.0, None, None
     if resume:
-        ck = checkpoints(run_dir)[-1]
-        state = load_checkpoint(ck)
-        cfg = config_of(state, ck)  # resume continues the saved run exactly
-        saved = state["config"]
-        train_scenes, heldout = saved.get("train_scenes"), saved.get("heldout_scenes")
-        if train_scenes is None:
-            raise TritoolError("checkpoint does not record its train_scenes (written by an older tritool); "
-                               "start a new run", ck)
-        missing = sorted(set(train_scenes) - set(ShardSet(data).scenes()))
-        if missing:
-            raise TritoolError(f"--resume: the run trained on scene(s) {missing}, which --data lacks", data)
-        start, elapsed0 = int(state["step"]), float(state.get("train_elapsed_s", 0.0))
-        if saved.get("time_budget"):
-            budget = TimeBudget.from_record(saved["time_budget"], budget_plan_step(cfg.train), start,
-                                            state.get("budget_window_s") or (), later=_saved_budget(run_dir), where=ck)
-        saved_cameras = saved.get("cameras")
-        first_choice = saved.get("thread_choice") if isinstance(saved.get("thread_choice"), dict) else None
-        if first_choice is not None and "threads" in first_choice:
-            threads = ThreadChoice(check_threads(first_choice["threads"], f"{ck}: thread_choice.threads"),
-                                   "the run's record", machine.cores_per_process())
-        else:  # a run from before the count was recorded ran with torch's default
-            threads = ThreadChoice(torch.get_num_threads(), "torch's default (the run recorded no count)",
-                                   machine.cores_per_process())
-            first_choice = None
+        _resume_from_checkpoint(f)
     else:
-        train_scenes, heldout = run_scenes(data, cfg.train.val_scenes)
-        threads = resolve_threads(cfg.train.threads)
-        first_choice = None
-    n_threads = int(_from_rank0([float(threads.threads)], d, dev)[0])  # every rank computes alike
-    # the run's count and how it was chosen at its start (a resume keeps the first record)
-    thread_choice = first_choice or {**threads.as_dict(), "threads": n_threads}
-    tc = cfg.train
-    if tc.time_budget_s and budget is None:
-        budget = TimeBudget(tc.time_budget_s, tc.steps, budget_plan_step(tc))
-    torch.set_num_threads(n_threads)
-
-    created_dir = not run_dir.exists()
-    wrote_config = False
-    step = start
-    last: dict = {}
+        f.train_scenes, f.heldout = run_scenes(data, cfg.train.val_scenes)
+        f.threads = resolve_threads(cfg.train.threads)
+    _settle_threads(f)
+    f.created_dir = not f.run_dir.exists()
     interrupted = False
-    stop_reason = None
     prev_handler = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)  # a killed job (Slurm, k8s) saves like Ctrl-C
     try:
-        dataset = FrameDataset(data, split="train", cameras=tc.cams, image_hw=tuple(cfg.model.image_hw),
-                               with_depth=tc.lambda_depth > 0, scenes=train_scenes,
-                               motion_compensation=tc.motion_compensation, max_pixels=tc.max_image_pixels)
-        if saved_cameras is not None and dataset.cameras != saved_cameras:
-            raise TritoolError(f"--resume: the run trained on cameras {saved_cameras}, --data gives {dataset.cameras}", data)
-        run = {"data": str(data), "cameras": dataset.cameras, "train_scenes": train_scenes,
-               "heldout_scenes": heldout, "thread_choice": thread_choice, "tritool_version": __version__}
-        if budget:
-            run["time_budget"] = budget.record()
-        torch.manual_seed(tc.seed)
-        model = build_model(cfg).to(dev)
-        optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-        if state is not None:
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-        net = model
-        if d.world > 1:
-            net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[d.local_rank] if dev.type == "cuda" else None)
-        loss_fn = ReconstructionLoss(lambda_lpips=tc.lambda_lpips if tc.lpips_patches else 0.0,
-                                     lambda_l1=tc.lambda_l1, lambda_depth=tc.lambda_depth).to(dev)
-
-        if d.is_main:
-            run_dir.mkdir(parents=True, exist_ok=True)
-            _write_config(run_dir, cfg, run, budget)
-            wrote_config = True
-            if resume:
-                _keep_log_upto(run_dir / METRICS, start)
-        # a time budget may plan more steps later (never more than the requested)
-        sampler = StepBatchSampler(len(dataset), tc.frames_per_step, tc.seed, start,
-                                   budget.requested if budget else tc.steps, d)
-        loader = FrameLoader(dataset, batch_sampler=sampler, workers=tc.num_workers, device=dev)  # decodes ahead
-        if on_event:
-            on_event("start", {"start": start, "steps": tc.steps, "resumed": resume, "threads": n_threads,
-                               "threads_chosen": threads.describe()})
-        t_loop0 = clock()
-        if budget:
-            budget.start_process(start, elapsed0)
-            if elapsed0 >= budget.budget_s and step < tc.steps:
-                stop_reason = "time_budget"
-        batches = iter(loader)
-        while step < tc.steps and stop_reason is None:
-            t0 = clock()
-            try:
-                batch = next(batches)
-            except StopIteration:
-                break
-            t_data = clock()
-            g = step_generator(tc.seed, step, d.rank)
-            torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=g)))
-            batch = {k: v.to(dev, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
-            origins, dirs, target, target_depth, n_rand = select_rays(
-                batch, tc.rays_per_step, tc.lpips_patches, tc.patch_size, tc.patch_stride, g)
-            lr = lr_at(step, tc, budget)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
-                out = net(batch["images"], batch["K"], batch["T_ego_cam"], origins.to(dev), dirs.to(dev))
-            loss, parts = _loss(loss_fn, out, target, target_depth, n_rand, tc)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-            optimizer.step()
-            step += 1
-            with torch.no_grad():
-                mse = torch.mean((out["rgb"][:, :n_rand].float() - target[:, :n_rand]) ** 2)
-            now = clock()
-            dt = now - t0
-            elapsed = elapsed0 + (now - t_loop0)
-            last = {"step": step, "loss": float(loss.detach()), **{k: float(v) for k, v in parts.items()},
-                    "train_psnr": float(-10 * torch.log10(mse.clamp_min(1e-10))), "grad_norm": float(gnorm),
-                    "lr": lr, "step_time_s": dt, "data_wait_s": t_data - t0,
-                    "rays_per_s": origins.shape[0] * origins.shape[1] * d.world / max(dt, 1e-9),
-                    "steps_total": tc.steps, "train_elapsed_s": elapsed, **_device_memory(dev)}
-            if budget:
-                plan, over = _budget_step(budget, step, elapsed, d, dev)
-                if plan is not None:
-                    first, replayed = not budget.plans, bool(budget.replay)
-                    budget.accept(plan)
-                    cfg = dataclasses.replace(cfg, train=dataclasses.replace(tc, steps=plan.steps))
-                    tc = cfg.train
-                    last["planned_steps"] = last["steps_total"] = plan.steps
-                    run["time_budget"] = budget.record()
-                    if d.is_main:
-                        _write_config(run_dir, cfg, run, budget)
-                    if on_event:
-                        on_event("plan", {"budget_s": budget.budget_s, "requested_steps": budget.requested,
-                                          **plan.as_dict(), "first": first, "replayed": replayed})
-                if over and step < tc.steps:
-                    stop_reason = "time_budget"
-            if d.is_main:
-                if step % tc.log_every == 0 or step == tc.steps or step == start + 1 or stop_reason:
-                    with open(run_dir / METRICS, "a") as f:
-                        f.write(json.dumps(last) + "\n")
-                if step % tc.checkpoint_every == 0 and step < tc.steps and not stop_reason:
-                    _checkpoint(run_dir, model, optimizer, step, cfg, run, tc.keep_checkpoints, elapsed, budget)
-                if on_step:
-                    on_step(last)
+        _set_up(f, on_event)
+        _loop(f, on_step, on_event)
     except KeyboardInterrupt:
         interrupted = True
     except BaseException:
-        if step == start and d.is_main:
-            _forget_unstarted_run(run_dir, created_dir, wrote_config and not resume)
+        if f.step == f.start and d.is_main:
+            _forget_unstarted_run(f.run_dir, f.created_dir, f.wrote_config and not resume)
         raise
     finally:
         signal.signal(signal.SIGTERM, prev_handler)
-    saved = None
-    if d.is_main:
-        if step > start:
-            elapsed = elapsed0 + (clock() - t_loop0)
-            saved = _checkpoint(run_dir, model, optimizer, step, cfg, run, tc.keep_checkpoints, elapsed, budget)
-        elif interrupted:
-            _forget_unstarted_run(run_dir, created_dir, wrote_config and not resume)
-        if not interrupted and (step >= tc.steps or stop_reason) and (step > start or not (run_dir / FINAL).exists()):
-            if stop_reason:
-                run = {**run, "stopped_by": stop_reason, "stopped_at_step": step}
-            save_checkpoint(run_dir / FINAL, model, None, step, cfg, run)
+    return _finish(f, interrupted)
+
+
+def _resume_from_checkpoint(f: _Fit) -> None:
+    """A resume continues the saved run exactly: its config, scenes, cameras, step, time budget and threads."""
+    from tritool.data.frame_shards import ShardSet
+
+    ck = checkpoints(f.run_dir)[-1]
+    f.state = load_checkpoint(ck)
+    f.cfg = config_of(f.state, ck)
+    saved = f.state["config"]
+    f.train_scenes, f.heldout = saved.get("train_scenes"), saved.get("heldout_scenes")
+    if f.train_scenes is None:
+        raise TritoolError("checkpoint does not record its train_scenes (written by an older tritool); "
+                           "start a new run", ck)
+    missing = sorted(set(f.train_scenes) - set(ShardSet(f.data).scenes()))
+    if missing:
+        raise TritoolError(f"--resume: the run trained on scene(s) {missing}, which --data lacks", f.data)
+    f.start, f.elapsed0 = int(f.state["step"]), float(f.state.get("train_elapsed_s", 0.0))
+    if saved.get("time_budget"):
+        f.budget = TimeBudget.from_record(saved["time_budget"], budget_plan_step(f.cfg.train), f.start,
+                                          f.state.get("budget_window_s") or (), later=_saved_budget(f.run_dir), where=ck)
+    f.saved_cameras = saved.get("cameras")
+    first_choice = saved.get("thread_choice") if isinstance(saved.get("thread_choice"), dict) else None
+    if first_choice is not None and "threads" in first_choice:
+        f.threads = ThreadChoice(check_threads(first_choice["threads"], f"{ck}: thread_choice.threads"),
+                                 "the run's record", machine.cores_per_process())
+        f.first_choice = first_choice
+    else:  # a run from before the count was recorded ran with torch's default
+        f.threads = ThreadChoice(torch.get_num_threads(), "torch's default (the run recorded no count)",
+                                 machine.cores_per_process())
+
+
+def _settle_threads(f: _Fit) -> None:
+    """Every rank takes rank 0's thread count; the run keeps how it was chosen at its start."""
+    f.n_threads = int(_from_rank0([float(f.threads.threads)], f.d, f.dev)[0])
+    f.first_choice = f.first_choice or {**f.threads.as_dict(), "threads": f.n_threads}
+    tc = f.cfg.train
+    if tc.time_budget_s and f.budget is None:
+        f.budget = TimeBudget(tc.time_budget_s, tc.steps, budget_plan_step(tc))
+    torch.set_num_threads(f.n_threads)
+    f.step = f.start
+
+
+def _set_up(f: _Fit, on_event) -> None:
+    """Data, model, optimizer, loss and loader; config.json written (rank 0)."""
+    from tritool.model.losses import ReconstructionLoss
+
+    cfg, tc, d = f.cfg, f.cfg.train, f.d
+    dataset = FrameDataset(f.data, split="train", cameras=tc.cams, image_hw=tuple(cfg.model.image_hw),
+                           with_depth=tc.lambda_depth > 0, scenes=f.train_scenes,
+                           motion_compensation=tc.motion_compensation, max_pixels=tc.max_image_pixels)
+    if f.saved_cameras is not None and dataset.cameras != f.saved_cameras:
+        raise TritoolError(f"--resume: the run trained on cameras {f.saved_cameras}, --data gives {dataset.cameras}",
+                           f.data)
+    f.run = {"data": str(f.data), "cameras": dataset.cameras, "train_scenes": f.train_scenes,
+             "heldout_scenes": f.heldout, "thread_choice": f.first_choice, "tritool_version": __version__}
+    if f.budget:
+        f.run["time_budget"] = f.budget.record()
+    torch.manual_seed(tc.seed)
+    f.model = build_model(cfg).to(f.dev)
+    f.optimizer = torch.optim.AdamW(f.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    if f.state is not None:
+        f.model.load_state_dict(f.state["model"])
+        f.optimizer.load_state_dict(f.state["optimizer"])
+    f.net = f.model
     if d.world > 1:
-        _write_sync_report(model, run_dir, d)
+        f.net = torch.nn.parallel.DistributedDataParallel(f.model, device_ids=[d.local_rank] if f.dev.type == "cuda"
+                                                          else None)
+    f.loss_fn = ReconstructionLoss(lambda_lpips=tc.lambda_lpips if tc.lpips_patches else 0.0,
+                                   lambda_l1=tc.lambda_l1, lambda_depth=tc.lambda_depth).to(f.dev)
+    if d.is_main:
+        f.run_dir.mkdir(parents=True, exist_ok=True)
+        _write_config(f.run_dir, cfg, f.run, f.budget)
+        f.wrote_config = True
+        if f.resume:
+            _keep_log_upto(f.run_dir / METRICS, f.start)
+    # a time budget may plan more steps later (never more than the requested)
+    sampler = StepBatchSampler(len(dataset), tc.frames_per_step, tc.seed, f.start,
+                               f.budget.requested if f.budget else tc.steps, d)
+    f.loader = FrameLoader(dataset, batch_sampler=sampler, workers=tc.num_workers, device=f.dev)  # decodes ahead
+    if on_event:
+        on_event("start", {"start": f.start, "steps": tc.steps, "resumed": f.resume, "threads": f.n_threads,
+                           "threads_chosen": f.threads.describe()})
+
+
+def _loop(f: _Fit, on_step, on_event) -> None:
+    """Steps until the schedule (or the time budget) ends; each logged, checkpointed and reported."""
+    f.t_loop0 = f.clock()
+    if f.budget:
+        f.budget.start_process(f.start, f.elapsed0)
+        if f.elapsed0 >= f.budget.budget_s and f.step < f.cfg.train.steps:
+            f.stop_reason = "time_budget"
+    batches = iter(f.loader)
+    while f.step < f.cfg.train.steps and f.stop_reason is None:
+        t0 = f.clock()
+        try:
+            batch = next(batches)
+        except StopIteration:
+            break
+        t_data = f.clock()
+        f.last = _train_step(f, batch, t0, t_data)
+        if f.budget:
+            _follow_budget(f, on_event)
+        tc = f.cfg.train
+        if f.d.is_main:
+            if f.step % tc.log_every == 0 or f.step == tc.steps or f.step == f.start + 1 or f.stop_reason:
+                with open(f.run_dir / METRICS, "a") as fh:
+                    fh.write(json.dumps(f.last) + "\n")
+            if f.step % tc.checkpoint_every == 0 and f.step < tc.steps and not f.stop_reason:
+                _checkpoint(f.run_dir, f.model, f.optimizer, f.step, f.cfg, f.run, tc.keep_checkpoints,
+                            f.last["train_elapsed_s"], f.budget)
+            if on_step:
+                on_step(f.last)
+
+
+def _train_step(f: _Fit, batch: dict, t0: float, t_data: float) -> dict:
+    """One optimiser step on a batch of frames (rays seeded by (seed, step, rank)); its logged metrics."""
+    tc, dev = f.cfg.train, f.dev
+    g = step_generator(tc.seed, f.step, f.d.rank)
+    torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=g)))
+    batch = {k: v.to(dev, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    origins, dirs, target, target_depth, n_rand = select_rays(
+        batch, tc.rays_per_step, tc.lpips_patches, tc.patch_size, tc.patch_stride, g)
+    lr = lr_at(f.step, tc, f.budget)
+    for group in f.optimizer.param_groups:
+        group["lr"] = lr
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
+        out = f.net(batch["images"], batch["K"], batch["T_ego_cam"], origins.to(dev), dirs.to(dev))
+    loss, parts = _loss(f.loss_fn, out, target, target_depth, n_rand, tc)
+    f.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    gnorm = torch.nn.utils.clip_grad_norm_(f.model.parameters(), tc.grad_clip)
+    f.optimizer.step()
+    f.step += 1
+    with torch.no_grad():
+        mse = torch.mean((out["rgb"][:, :n_rand].float() - target[:, :n_rand]) ** 2)
+    now = f.clock()
+    dt = now - t0
+    return {"step": f.step, "loss": float(loss.detach()), **{k: float(v) for k, v in parts.items()},
+            "train_psnr": float(-10 * torch.log10(mse.clamp_min(1e-10))), "grad_norm": float(gnorm),
+            "lr": lr, "step_time_s": dt, "data_wait_s": t_data - t0,
+            "rays_per_s": origins.shape[0] * origins.shape[1] * f.d.world / max(dt, 1e-9),
+            "steps_total": tc.steps, "train_elapsed_s": f.elapsed0 + (now - f.t_loop0), **_device_memory(dev)}
+
+
+def _follow_budget(f: _Fit, on_event) -> None:
+    """After a step of a time-budgeted run: accept a (re-)plan of the step count, or stop at the budget."""
+    plan, over = _budget_step(f.budget, f.step, f.last["train_elapsed_s"], f.d, f.dev)
+    if plan is not None:
+        first, replayed = not f.budget.plans, bool(f.budget.replay)
+        f.budget.accept(plan)
+        f.cfg = dataclasses.replace(f.cfg, train=dataclasses.replace(f.cfg.train, steps=plan.steps))
+        f.last["planned_steps"] = f.last["steps_total"] = plan.steps
+        f.run["time_budget"] = f.budget.record()
+        if f.d.is_main:
+            _write_config(f.run_dir, f.cfg, f.run, f.budget)
+        if on_event:
+            on_event("plan", {"budget_s": f.budget.budget_s, "requested_steps": f.budget.requested,
+                              **plan.as_dict(), "first": first, "replayed": replayed})
+    if over and f.step < f.cfg.train.steps:
+        f.stop_reason = "time_budget"
+
+
+def _finish(f: _Fit, interrupted: bool) -> dict:
+    """The last checkpoint and model.pt (rank 0), the DDP sync report; FitInterrupted after an interruption."""
+    tc = f.cfg.train
+    saved = None
+    if f.d.is_main:
+        if f.step > f.start:
+            elapsed = f.elapsed0 + (f.clock() - f.t_loop0)
+            saved = _checkpoint(f.run_dir, f.model, f.optimizer, f.step, f.cfg, f.run, tc.keep_checkpoints, elapsed,
+                                f.budget)
+        elif interrupted:
+            _forget_unstarted_run(f.run_dir, f.created_dir, f.wrote_config and not f.resume)
+        if not interrupted and (f.step >= tc.steps or f.stop_reason) and (f.step > f.start or
+                                                                           not (f.run_dir / FINAL).exists()):
+            run = {**f.run, "stopped_by": f.stop_reason, "stopped_at_step": f.step} if f.stop_reason else f.run
+            save_checkpoint(f.run_dir / FINAL, f.model, None, f.step, f.cfg, run)
+    if f.d.world > 1:
+        _write_sync_report(f.model, f.run_dir, f.d)
     if interrupted:
-        raise FitInterrupted(step, start, tc.steps, saved)
-    if stop_reason:
-        last = {**last, "stopped_by": stop_reason}
-    return last
+        raise FitInterrupted(f.step, f.start, tc.steps, saved)
+    return {**f.last, "stopped_by": f.stop_reason} if f.stop_reason else f.last
 
 
 def _device_memory(dev) -> dict:

@@ -228,56 +228,26 @@ def _actor_model(checkpoint: str, checkpoint_sha256: str, threads: int):
     return run.model, run.cfg
 
 
-@writes_output_folder("out_dir", TOKENS_MANIFEST, TOKENS_FORMAT)  # checked, locked, stale temp files removed
-def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
-                  progress: Callable[[str, int, int], None] | None = None) -> dict:
-    run = load_run(run_dir, "cpu")
-    model, cfg, ckpt = run.model, run.cfg, run.path
-    layout = TokenLayout(model.grid_spec.shape, tuple(opts.patch), opts.halfplane, cfg.model.feat_dim)
-    layout.counts()  # raises a clear error now for a patch size that does not divide a plane
-    if opts.mode not in ("continuous", "discrete"):
-        raise TritoolError(f"--mode must be continuous or discrete, got {opts.mode!r}")
-    if opts.mode == "discrete" and model.fsq is None:
-        raise TritoolError("--mode discrete needs a model trained with FSQ (tritool fit --fsq-levels 8,5,5,5)", run_dir)
-    if opts.dtype not in ("float16", "float32"):
-        raise TritoolError(f"--dtype must be float16 or float32, got {opts.dtype!r}")
-    ds = ShardSet(data, verify=opts.verify)
-    for i in range(len(ds.manifest["shards"])):
-        if not ds.shard_path(i).exists():
-            raise TritoolError("source shard listed in the manifest is missing", ds.shard_path(i))
-    cams = resolve_cameras(ds.camera_names, opts.cams)
-    scenes = ds.scenes(None if opts.split == "all" else opts.split)
-    if not scenes:
-        raise TritoolError(f"split {opts.split!r} has no scenes", data)
-    traj = trajectory_spec(opts)  # one trajectory length for the whole export (fixed-size columns)
-    units = select_part([Unit(id=s, scenes=(s,)) for s in scenes], opts.part, "scenes")
-    out_dir = Path(out_dir)  # created (and removed again on failure if nothing finished) by writes_output_folder
-    ckpt_sha256, source_sha256 = sha256_file(ckpt), manifest_hash(Path(data))
-    fingerprint = export_fingerprint(opts, cams, traj, ckpt_sha256, source_sha256)
-    check_other_parts(out_dir, {f"tokens-{u.id}" for u in units}, fingerprint, opts.overwrite)
-    earlier = _earlier_scenes(out_dir, ds.scenes(), {u.id for u in units}, fingerprint)
+def _scene_timing(ds: ShardSet, scenes: list[str], traj: TrajectorySpec, data: Path) -> tuple[dict, dict]:
+    """(scene -> frame rate, scene -> waypoint tolerance in ns), checked before any output: the trajectory
+    needs the frames of a scene in time order."""
     rates, tolerances = {}, {}
-    for s in [u.id for u in units] + sorted(earlier):
+    for s in scenes:
         refs = sorted(ds.refs(scenes=[s]), key=lambda r: r.frame_index)
         stamps = np.array([ds.read_columns(r, ["timestamp_ns"])["timestamp_ns"] for r in refs], dtype=np.int64)
-        if (np.diff(stamps) <= 0).any():  # checked before any output: the trajectory needs a time order
+        if (np.diff(stamps) <= 0).any():
             k = int(np.flatnonzero(np.diff(stamps) <= 0)[0])
             raise TritoolError(f"scene {s!r}: frame {refs[k + 1].frame_index} at {stamps[k + 1]} ns does not follow "
                                f"frame {refs[k].frame_index} at {stamps[k]} ns (timestamps must increase)", data)
         rates[s] = frame_rate_hz(stamps)
         tolerances[s] = default_tolerance_ns(stamps) if traj.tolerance_ns is None else traj.tolerance_ns
-    finished = lambda u: _finished(out_dir, u.id, traj, fingerprint, opts.overwrite)  # noqa: E731
-    unit_opts, on_ray = opts, {}
-    if opts.engine == "ray":  # --workers actors, each loading the checkpoint once; one scene at a time
-        unit_opts = replace(opts, loader_workers=0 if opts.loader_workers is None else opts.loader_workers)
-        on_ray = dict(load=_actor_model, load_args=(str(ckpt), ckpt_sha256, torch.get_num_threads()),
-                      num_gpus=opts.gpus_per_actor)
-    with unit_runner(opts.engine, opts.ray_address, **on_ray) as runner:
-        records = runner(units, finished, _export_worker, lambda u: (data, u.id, out_dir, unit_opts, traj, fingerprint),
-                         opts.workers, progress, shared=(model, cfg),
-                         start_method="spawn")  # local: model loaded once, sent once per process
-    clear_stale_tmp(out_dir)  # a killed Ray actor's temp files (its scene was redone); no one writes here now
-    records.update(earlier)
+    return rates, tolerances
+
+
+def _manifest(opts: ExportOptions, run, model, ckpt: Path, ckpt_sha256: str, source_sha256: str, data: Path,
+              ds: ShardSet, layout: TokenLayout, cams: list[str], traj: TrajectorySpec, records: dict, rates: dict,
+              tolerances: dict) -> dict:
+    """tokens_manifest.json: this export's scenes and those earlier exports left here, in data order."""
     listed = [s for s in ds.scenes() if s in records]  # this export's scenes and the earlier ones, in data order
     shards = [s for scene in listed for s in records[scene]["shards"]]
     manifest = {
@@ -317,5 +287,51 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
         "totals": {"frames": sum(s["rows"] for s in shards), "shards": len(shards),
                    "tokens_per_frame": sum(layout.counts().values())},
     }
+    return manifest
+
+
+@writes_output_folder("out_dir", TOKENS_MANIFEST, TOKENS_FORMAT)  # checked, locked, stale temp files removed
+def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
+                  progress: Callable[[str, int, int], None] | None = None) -> dict:
+    run = load_run(run_dir, "cpu")
+    model, cfg, ckpt = run.model, run.cfg, run.path
+    layout = TokenLayout(model.grid_spec.shape, tuple(opts.patch), opts.halfplane, cfg.model.feat_dim)
+    layout.counts()  # raises a clear error now for a patch size that does not divide a plane
+    if opts.mode not in ("continuous", "discrete"):
+        raise TritoolError(f"--mode must be continuous or discrete, got {opts.mode!r}")
+    if opts.mode == "discrete" and model.fsq is None:
+        raise TritoolError("--mode discrete needs a model trained with FSQ (tritool fit --fsq-levels 8,5,5,5)", run_dir)
+    if opts.dtype not in ("float16", "float32"):
+        raise TritoolError(f"--dtype must be float16 or float32, got {opts.dtype!r}")
+    ds = ShardSet(data, verify=opts.verify)
+    for i in range(len(ds.manifest["shards"])):
+        if not ds.shard_path(i).exists():
+            raise TritoolError("source shard listed in the manifest is missing", ds.shard_path(i))
+    cams = resolve_cameras(ds.camera_names, opts.cams)
+    scenes = ds.scenes(None if opts.split == "all" else opts.split)
+    if not scenes:
+        raise TritoolError(f"split {opts.split!r} has no scenes", data)
+    traj = trajectory_spec(opts)  # one trajectory length for the whole export (fixed-size columns)
+    units = select_part([Unit(id=s, scenes=(s,)) for s in scenes], opts.part, "scenes")
+    out_dir = Path(out_dir)  # created (and removed again on failure if nothing finished) by writes_output_folder
+    ckpt_sha256, source_sha256 = sha256_file(ckpt), manifest_hash(Path(data))
+    fingerprint = export_fingerprint(opts, cams, traj, ckpt_sha256, source_sha256)
+    check_other_parts(out_dir, {f"tokens-{u.id}" for u in units}, fingerprint, opts.overwrite)
+    earlier = _earlier_scenes(out_dir, ds.scenes(), {u.id for u in units}, fingerprint)
+    rates, tolerances = _scene_timing(ds, [u.id for u in units] + sorted(earlier), traj, data)
+    finished = lambda u: _finished(out_dir, u.id, traj, fingerprint, opts.overwrite)  # noqa: E731
+    unit_opts, on_ray = opts, {}
+    if opts.engine == "ray":  # --workers actors, each loading the checkpoint once; one scene at a time
+        unit_opts = replace(opts, loader_workers=0 if opts.loader_workers is None else opts.loader_workers)
+        on_ray = dict(load=_actor_model, load_args=(str(ckpt), ckpt_sha256, torch.get_num_threads()),
+                      num_gpus=opts.gpus_per_actor)
+    with unit_runner(opts.engine, opts.ray_address, **on_ray) as runner:
+        records = runner(units, finished, _export_worker, lambda u: (data, u.id, out_dir, unit_opts, traj, fingerprint),
+                         opts.workers, progress, shared=(model, cfg),
+                         start_method="spawn")  # local: model loaded once, sent once per process
+    clear_stale_tmp(out_dir)  # a killed Ray actor's temp files (its scene was redone); no one writes here now
+    records.update(earlier)
+    manifest = _manifest(opts, run, model, ckpt, ckpt_sha256, source_sha256, data, ds, layout, cams, traj, records,
+                         rates, tolerances)
     write_json_atomic(out_dir / TOKENS_MANIFEST, manifest)
     return manifest
