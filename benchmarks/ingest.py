@@ -132,7 +132,7 @@ def build_sources(tmp: Path, copies: int, real: Path | None = None, frames_per_s
     from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
     from tritool.synthetic.nuscenes_writer import write_nuscenes
-    from tritool.synthetic.write_mcap import write_mcap
+    from tritool.data.sources.mcap.write import write_mcap
 
     base = tmp / "base"
     src_root = real if real is not None else ROOT / "sample_data" / "nuscenes"

@@ -5,7 +5,7 @@
     python benchmarks/mcap_ingest.py --format waymo-v2   # one ~200 MB camera_image row group, 5 cameras
 
 Writes a synthetic log of noise JPEGs (incompressible, so the file really is --mb megabytes) with
-`tritool.synthetic.write_mcap`, then ingests it in a fresh subprocess; peak RSS is that process's
+`tritool.data.sources.mcap.write`, then ingests it in a fresh subprocess; peak RSS is that process's
 VmHWM (Linux; ru_maxrss elsewhere, which can include the parent's peak).
 Baselines measured in that same subprocess: RSS after imports (Python + pyarrow + mcap + OpenCV) and the
 time for the mcap library alone to iterate every message of the file (Waymo v2: pyarrow alone iterating
@@ -77,7 +77,7 @@ def make_log(path: Path, mb: float, encoding: str, cams: int, hw: tuple[int, int
     from tests.data.io_frames import T_ego_cam, T_world_ego_at
     from tritool.data.frame import CameraImage, Frame
     from tritool.data.images import encode_jpeg
-    from tritool.synthetic.write_mcap import write_mcap
+    from tritool.data.sources.mcap.write import write_mcap
     from tritool.geometry.camera import make_K
 
     h, w = hw

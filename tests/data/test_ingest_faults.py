@@ -9,7 +9,7 @@ from tests.data.io_frames import make_frames
 from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.data.sources import open_source
 from tritool.data.sources.waymo.tfrecord import scan_records, write_records
-from tritool.synthetic.write_mcap import RawMessage, write_mcap
+from tritool.data.sources.mcap.write import RawMessage, write_mcap
 from tritool.synthetic.write_waymo_v1 import camera_id_map, frame_message, write_waymo_v1_tfrecord
 from tritool.synthetic.write_waymo_v2 import write_waymo_v2
 from tritool.errors import TritoolError

@@ -13,7 +13,7 @@ from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
 from tritool.data.sources.mcap.source import McapOptions, McapSource, camera_names_for, pair_calibrations, raw_to_rgb8
-from tritool.synthetic.write_mcap import write_mcap
+from tritool.data.sources.mcap.write import write_mcap
 from tritool.geometry.camera import T_WAYMOCAM_CVCAM
 
 

@@ -14,7 +14,7 @@ from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
 from tritool.data.sources.mcap.camera import topic_kind
 from tritool.data.sources.mcap.source import McapOptions, McapSource
-from tritool.synthetic.write_mcap import write_mcap
+from tritool.data.sources.mcap.write import write_mcap
 from tritool.geometry import camera
 from tritool.geometry.se3 import invert_T
 

@@ -15,7 +15,7 @@ from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.mcap.tf import choose_vehicle_frame
 from tritool.data.sources.mcap.tf_tree import TfTree
-from tritool.synthetic.write_mcap import write_mcap
+from tritool.data.sources.mcap.write import write_mcap
 from tritool.errors import TritoolError
 from tritool.geometry.se3 import make_T
 

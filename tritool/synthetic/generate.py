@@ -226,7 +226,7 @@ def _write_layout_copies(out_dir: Path, frames: list[Frame]) -> dict:
     """The same scene as an MCAP log (Foxglove protobuf) and as a Waymo v2 Parquet layout (no depth)."""
     import dataclasses
 
-    from .write_mcap import write_mcap
+    from tritool.data.sources.mcap.write import write_mcap
     from .write_waymo_v2 import write_waymo_v2
 
     plain = [dataclasses.replace(f, cameras=[dataclasses.replace(c, depth_bytes=None, depth_scale=0.0)

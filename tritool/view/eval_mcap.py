@@ -10,7 +10,7 @@ Per evaluated frame and camera, three Foxglove `CompressedImage` topics (PNG, lo
 with `/<camera>/camera_info` (`CameraCalibration`: the pinhole K of that size, no distortion, so one calibration
 is true for all three), `/tf_static` (vehicle <- each `<camera>_optical_frame`, its T_ego_cam) and `/tf`
 (world <- vehicle at the frame's and each image's stamp), written by the project's MCAP writer
-(`tritool.synthetic.write_mcap`: `frame_events`, `McapOut`), so Foxglove's 3D panel places every image in
+(`tritool.data.sources.mcap.write`: `frame_events`, `McapOut`), so Foxglove's 3D panel places every image in
 its camera frustum. The pose at an image's stamp is the one the model rendered from:
 T_world_ego(frame) @ T_ref_cam @ inv(T_ego_cam), which is the image's own ego pose under motion compensation
 and the frame's without it.
@@ -37,7 +37,7 @@ from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import encode_png
 from tritool.data.frame_shards import ShardSet
 from tritool.data.sources.mcap.topics import DERIVED_FROM_KEY
-from tritool.synthetic.write_mcap import McapLayout, McapOut, frame_events, image_event, static_tf_event
+from tritool.data.sources.mcap.write import McapLayout, McapOut, frame_events, image_event, static_tf_event
 from tritool.geometry.se3 import invert_T
 from tritool.metrics.report import ERROR_GAIN, abs_error_u8, to_u8
 

@@ -1,4 +1,6 @@
-"""Write tritool Frames as an MCAP log (for tests and sample data): Foxglove protobuf or JSON, or ROS 2.
+"""Write tritool Frames as an MCAP log: Foxglove protobuf or JSON, or ROS 2. The writer beside the reader:
+eval-recon --mcap streams its frames through it (tritool.view.eval_mcap), and the synthetic sample data and
+the tests write whole logs with `write_mcap`.
 
 Layout written (what `McapSource` reads back with its defaults):
   /<cam>/image        foxglove.CompressedImage | sensor_msgs/msg/CompressedImage (JPEG/PNG bytes as given),
