@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from tests.view.conftest import CAMS, COLOURS
 from tritool.cli.app import app
-from tritool.view.browser import Browser, find_browser, screenshot_when
+from tools.browser import Browser, find_browser, screenshot_when
 from tritool.view.viewer import LOOPBACK, serve
 
 SIZE = (1600, 900)
@@ -58,7 +58,7 @@ def test_web_viewer_shows_the_recording(colour_shards, tmp_path):
         finally:
             served.stop()
     (tmp_path / "screenshot.png").write_bytes(png)
-    from tritool.view.browser import decode_png
+    from tools.browser import decode_png
 
     rgb = decode_png(png)
     assert rgb.shape[:2] == (SIZE[1], SIZE[0])

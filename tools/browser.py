@@ -1,4 +1,5 @@
-"""Screenshots of a page in headless Chromium (the web viewer test and the README picture).
+"""Screenshots of a page in headless Chromium (the web viewer test and the README picture). A tool of this
+repository, not of the library: nothing in tritool imports it.
 
 Chromium runs headless, sandbox off (root in containers), no GPU: WebGL through SwiftShader, the software
 rasteriser Chromium bundles; no background networking, component updates, first-run, or sync, and a fresh
@@ -6,7 +7,7 @@ profile folder per run. It is driven over the DevTools protocol on a pipe (--rem
 messages separated by NUL on file descriptors 3 and 4), so no port is opened and no client library is needed.
 Debian: `apt-get install chromium`.
 
-    python -m tritool.view.browser URL OUT.png [--wait-s 20]
+    python tools/browser.py URL OUT.png [--wait-s 20]   (or python -m tools.browser from the repository root)
 """
 
 from __future__ import annotations
