@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from tritool.coerce import build
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.model.presets import (ModelConfig, apply_overrides, config_from_dict, config_to_dict, get_preset,
                                    parse_value)
@@ -75,7 +76,8 @@ def fit_config_to_dict(cfg: FitConfig) -> dict:
 def fit_config_from_dict(d: dict) -> FitConfig:
     # Runs saved before the switch existed trained with every camera at the frame's ego pose: keep that.
     train = {"motion_compensation": False, **d["train"]}
-    return FitConfig(model=config_from_dict(d["model"]), train=TrainConfig(**train), preset=d.get("preset", "?"))
+    return FitConfig(model=config_from_dict(d["model"]), train=build(TrainConfig, train, "train"),
+                     preset=d.get("preset", "?"))
 
 
 def override_fit(cfg: FitConfig, overrides: list[str]) -> FitConfig:
@@ -96,4 +98,4 @@ def override_fit(cfg: FitConfig, overrides: list[str]) -> FitConfig:
         else:
             model_over.append(o[len("model."):] if key.startswith("model.") else o)
     return FitConfig(model=apply_overrides(cfg.model, model_over) if model_over else cfg.model,
-                     train=TrainConfig(**train), preset=cfg.preset)
+                     train=build(TrainConfig, train, "train"), preset=cfg.preset)

@@ -22,6 +22,7 @@ import json
 import typing
 from dataclasses import dataclass, field
 
+from tritool.coerce import build
 from tritool.errors import TritoolError
 from tritool.geometry.grid import GridSpec
 
@@ -192,65 +193,7 @@ def config_from_dict(d: dict, cls: type = ModelConfig):
     """Inverse of config_to_dict: rebuilds the dataclass tree, coercing lists back to tuples where the
     field is a tuple. Unknown keys raise TritoolError (a stale or foreign config should not load silently);
     missing keys take the dataclass defaults."""
-    return _build(cls, d, where=cls.__name__)
-
-
-def _build(cls, d, where: str):
-    if not isinstance(d, dict):
-        raise TritoolError(f"expected an object for {cls.__name__}, got {type(d).__name__}", where=where)
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise TritoolError(f"unknown config keys {unknown}; known: {sorted(names)}", where=where)
-    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}") for k, v in d.items()}
-    return cls(**kwargs)
-
-
-def _coerce(tp, value, where: str):
-    """value (JSON-typed) -> the annotated type tp."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        errors = []
-        for a in inner:
-            try:
-                return _coerce(a, value, where)
-            except TritoolError as e:
-                errors.append(e.message)
-        raise TritoolError(f"{value!r} fits none of {inner}: {errors}", where=where)
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, where)
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)) or len(value) != len(args):
-            raise TritoolError(f"expected {len(args)} values, got {value!r}", where=where)
-        return tuple(_coerce(a, v, where) for a, v in zip(args, value))
-    if origin is list:
-        if not isinstance(value, (list, tuple)):
-            raise TritoolError(f"expected a list, got {value!r}", where=where)
-        return [_coerce(args[0], v, where) for v in value]
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise TritoolError(f"expected true/false, got {value!r}", where=where)
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        raise TritoolError(f"expected an integer, got {value!r}", where=where)
-    if tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        raise TritoolError(f"expected a number, got {value!r}", where=where)
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise TritoolError(f"expected a string, got {value!r}", where=where)
-    return value
+    return build(cls, d, cls.__name__)
 
 
 # --------------------------------------------------------------------------------------------- overrides

@@ -1,9 +1,10 @@
 """Typed source options: one frozen dataclass per format (`Source.Options`), built from what the user gave.
 
 The CLI (and `open_source`) hands over loose values -- CLI text, lists, dicts -- by option name; the
-dataclass coerces each to its field's type (`tuple[str, ...] | None` takes "a,b" or a list; `bool` takes
-true/false/1/0/yes/no; a `dict[str, str]` takes "k=v,k=v" or a JSON object) and checks it, so a typo or a
-value of the wrong kind is a one-line TritoolError naming the CLI flag, before anything is read. An option
+dataclass coerces each to its field's type by the rules every config shares (tritool.coerce:
+`tuple[str, ...] | None` takes "a,b" or a list; `bool` takes true/false/1/0/yes/no; a `dict[str, str]` takes
+"k=v,k=v" or a JSON object; floats must be finite) and checks it, so a typo or a value of the wrong kind is a
+one-line TritoolError naming the CLI flag, before anything is read. An option
 the format does not have is refused the same way (no `**_` swallowing it).
 
 The ingest fingerprint of a source is `options.fingerprint()`: every field except the SELECTION ones
@@ -17,15 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import types
 import typing
 from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
 
+from tritool.coerce import coerce
 from tritool.errors import TritoolError
-
-_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 
 
 def option(default: Any = None, *, cli: str | None = None, help: str = "") -> Any:
@@ -47,7 +45,7 @@ class SourceOptions:
     def __post_init__(self):
         hints = typing.get_type_hints(type(self))
         for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, _coerce(getattr(self, f.name), hints[f.name], self.label(f.name)))
+            object.__setattr__(self, f.name, coerce(getattr(self, f.name), hints[f.name], self.label(f.name)))
         self.check()
 
     def check(self) -> None:
@@ -87,79 +85,3 @@ class SourceOptions:
     def given(self) -> dict:
         """The options that differ from their defaults (for the manifest's source entry)."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if getattr(self, f.name) != f.default}
-
-
-def _coerce(value: Any, hint: Any, label: str) -> Any:
-    """`value` as type `hint` (module docstring), or a TritoolError naming `label`."""
-    args = typing.get_args(hint)
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        if value is None or value == "":
-            if type(None) in args:
-                return None
-        inner = [a for a in args if a is not type(None)]
-        if len(inner) != 1:
-            raise TypeError(f"{label}: unsupported option type {hint}")
-        hint, args = inner[0], typing.get_args(inner[0])
-        optional = True
-    else:
-        optional = False
-    origin = typing.get_origin(hint)
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
-            return value.strip().lower() in _TRUE
-        raise TritoolError(f"{label} must be true or false, got {value!r}")
-    if hint in (int, float):
-        if isinstance(value, bool):
-            raise TritoolError(f"{label} must be a number, got {value!r}")
-        try:
-            number = hint(value.strip() if isinstance(value, str) else value)
-        except (TypeError, ValueError):
-            kind = "an integer" if hint is int else "a number"
-            raise TritoolError(f"{label} must be {kind}, got {value!r}") from None
-        if hint is float and not math.isfinite(number):
-            raise TritoolError(f"{label} must be finite, got {value!r}")
-        if hint is int and isinstance(value, float) and value != number:
-            raise TritoolError(f"{label} must be an integer, got {value!r}")
-        return number
-    if hint is str:
-        if not isinstance(value, str):
-            raise TritoolError(f"{label} must be text, got {value!r}")
-        return value
-    if origin is tuple and args and args[-1] is Ellipsis and args[0] is str:
-        items = value.split(",") if isinstance(value, str) else value
-        if not isinstance(items, (list, tuple)) or not all(isinstance(s, str) for s in items):
-            raise TritoolError(f"{label} must be names separated by commas, got {value!r}")
-        items = tuple(s.strip() for s in items if s.strip())
-        return None if optional and not items else items
-    if origin is dict and args == (str, str):
-        mapping = _as_mapping(value, label)
-        return None if optional and not mapping else mapping
-    raise TypeError(f"{label}: unsupported option type {hint}")
-
-
-def _as_mapping(value: Any, label: str) -> dict[str, str]:
-    """A dict, JSON object text, or 'k=v,k=v' text -> {str: str}."""
-    if isinstance(value, Mapping):
-        return {str(k): str(v) for k, v in value.items()}
-    if not isinstance(value, str):
-        raise TritoolError(f"{label} must be key=value pairs separated by commas, got {value!r}")
-    text = value.strip()
-    if text.startswith("{"):
-        try:
-            d = json.loads(text)
-        except (json.JSONDecodeError, RecursionError) as e:
-            raise TritoolError(f"{label}: not a JSON object ({e})") from None
-        if not isinstance(d, dict):
-            raise TritoolError(f"{label}: not a JSON object")
-        return {str(k): str(v) for k, v in d.items()}
-    out = {}
-    for part in text.split(","):
-        if not part.strip():
-            continue
-        if "=" not in part:
-            raise TritoolError(f"{label}: expected key=value pairs separated by commas, got {part!r}")
-        k, v = part.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
