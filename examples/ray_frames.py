@@ -22,7 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import ray  # noqa: E402
 
 import tritool.ray  # noqa: E402
-from tritool.data.dataset import parse_hw, resolve_cameras  # noqa: E402
+from tritool.cli.values import parse_hw  # noqa: E402
+from tritool.data.dataset import resolve_cameras  # noqa: E402
 from tritool.data.frame_shards import ShardSet  # noqa: E402
 
 

@@ -3,7 +3,8 @@ import pytest
 import torch
 
 from tests.data.fixtures import FakeSource
-from tritool.data.dataset import FrameDataset, parse_hw, resolve_cameras
+from tritool.cli.values import parse_hw
+from tritool.data.dataset import FrameDataset, resolve_cameras
 from tritool.jobs.ingest import IngestOptions, ingest
 from tritool.errors import TritoolError
 

@@ -9,7 +9,8 @@ from typing import List, Optional
 import typer
 from rich.table import Table
 
-from tritool.cli.common import console, out, shown, split_list, user_errors
+from tritool.cli.common import console, out, shown, user_errors
+from tritool.cli.values import parse_hw_list, parse_int_list, parse_ints, split_list
 
 bench_app = typer.Typer(help="Benchmarks (numbers from this machine; ratios against a baseline in the same process).",
                         no_args_is_help=True)
@@ -33,7 +34,7 @@ def prefill_cmd(
     with user_errors():
         if size not in SIZES:
             raise TritoolError(f"--size must be one of {', '.join(SIZES)}")
-        cfg = PrefillConfig(cams=[int(c) for c in split_list(cams)], frames=[int(f) for f in split_list(frames)],
+        cfg = PrefillConfig(cams=list(parse_int_list(cams, "--cams")), frames=list(parse_int_list(frames, "--frames")),
                             size=size, preset=preset, repeats=repeats, device=device)
         res = run_prefill(cfg)
         t = Table(title=f"prefill, decoder {size} ({res['machine'].get('gpu', 'CPU')})")
@@ -97,15 +98,10 @@ def policy_cmd(
                 if value < (0 if name == "mixer_layers" else 1):
                     raise TritoolError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
                 setattr(cfg.policy, name, value)
-        try:
-            if seeds:
-                cfg.seeds = tuple(int(s) for s in split_list(seeds))
-            if grid:
-                cfg.grid = tuple(int(g) for g in split_list(grid))
-        except ValueError:
-            raise TritoolError("--seeds and --grid take comma-separated integers") from None
-        if grid and len(cfg.grid) != 3:
-            raise TritoolError(f"--grid needs three sizes Sx,Sy,Sz, got {grid!r}")
+        if seeds:
+            cfg.seeds = parse_int_list(seeds, "--seeds")
+        if grid:
+            cfg.grid = parse_ints(grid, 3, "--grid", "Sx,Sy,Sz")
         if variants:
             cfg.variants = tuple(split_list(variants))
         res = run_policy_bench(cfg, log=lambda m: console.print(m, highlight=False, markup=False))
@@ -151,7 +147,6 @@ def capacity_cmd(
 
     from tritool.atomic import lock_folder
     from tritool.bench.capacity import CapacityConfig, markdown, run_capacity, write_outputs
-    from tritool.data.dataset import parse_hw
     from tritool.engine.autodecode import AutodecodeConfig
     from tritool.errors import TritoolError
 
@@ -168,19 +163,14 @@ def capacity_cmd(
         for name, v in (("ad-minutes", ad_minutes), ("ae-minutes", ae_minutes), ("ad-lr", ad_lr)):
             if v is not None and not v > 0:
                 raise TritoolError(f"--{name} must be positive, got {v}")
-        try:
-            patch_t = tuple(int(x) for x in split_list(patch))
-        except ValueError:
-            raise TritoolError(f"--patch takes three integers p_x,p_y,p_z, got {patch!r}") from None
-        if len(patch_t) != 3:
-            raise TritoolError(f"--patch takes three integers p_x,p_y,p_z, got {patch!r}")
+        patch_t = parse_ints(patch, 3, "--patch", "p_x,p_y,p_z")
         cfg = CapacityConfig(
             data=data, work=work, preset=preset, overrides=list(set_), scenes=split_list(scenes),
             val_scenes=split_list(val_scenes), frames=frames, stages=tuple(split_list(stages) or ()),
             autodecode=AutodecodeConfig(steps=ad_steps, lr_planes=ad_lr, eval_every=ad_eval_every,
                                         time_budget_s=ad_minutes * 60 if ad_minutes else None),
             ae_steps=ae_steps, ae_minutes=ae_minutes, run=run,
-            resolutions=[parse_hw(r) for r in split_list(resolution)] if resolution else None, patch=patch_t, cams=cams)
+            resolutions=parse_hw_list(resolution, "--resolution"), patch=patch_t, cams=cams)
         work.mkdir(parents=True, exist_ok=True)
         with lock_folder(work, "capacity work folder"):
             result, pictures = run_capacity(cfg, log=lambda m: console.print(shown(m), soft_wrap=True))

@@ -1,5 +1,5 @@
-"""What every verb shares: the console, one-line errors, progress bars, option parsers, and how user-controlled
-text (scene, camera and file names, paths, messages quoting them) reaches the terminal."""
+"""What every verb shares: the console, one-line errors, progress bars, and how user-controlled text (scene,
+camera and file names, paths, messages quoting them) reaches the terminal. Option values: cli/values.py."""
 
 from __future__ import annotations
 
@@ -73,10 +73,3 @@ def progress(transient: bool = False) -> Progress:
         console=console,
         transient=transient,
     )
-
-
-def split_list(text: str | None) -> list[str] | None:
-    if text is None:
-        return None
-    items = [s.strip() for s in text.split(",") if s.strip()]
-    return items or None

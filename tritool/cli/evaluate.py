@@ -11,7 +11,8 @@ from typing import List, Optional
 
 import typer
 
-from tritool.cli.common import console, out, progress, shown, split_list, user_errors
+from tritool.cli.common import console, out, progress, shown, user_errors
+from tritool.cli.values import max_image_pixels_option, no_verify_option, parse_hw_list, split_list
 
 
 def eval_cmd(
@@ -31,15 +32,12 @@ def eval_cmd(
                                         "/<camera>/image, /recon, /error (PNG) with calibration and /tf; one "
                                         "rendering per frame: the largest camera set at its largest resolution."),
     device: str = typer.Option("cpu", help="cpu | cuda"),
-    no_verify: bool = typer.Option(False, "--no-verify", help="Skip checking each shard against the sha256 its "
-                                   "manifest records (done once per shard before its first read)."),
+    no_verify: bool = no_verify_option(),
     workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader processes decoding frames "
                                           "(default: min(4, cores - 1))."),
-    max_image_pixels: int = typer.Option(64_000_000, "--max-image-pixels",
-                                         help="Refuse images whose header claims more pixels."),
+    max_image_pixels: int = max_image_pixels_option(),
 ):
     """PSNR/SSIM(/LPIPS) per camera set, resolution and camera on held-out frames, with baselines."""
-    from tritool.data.dataset import parse_hw
     from tritool.data.frame_shards import verifying_shards
     from tritool.engine.evaluate import EvalRequest, check_output_dir, eval_output_dir, eval_output_folder, evaluate
     from tritool.metrics.report import per_camera_table, summary_table, write_outputs, write_report
@@ -47,7 +45,7 @@ def eval_cmd(
     from tritool.view.eval_mcap import eval_mcap
 
     with user_errors(), verifying_shards(not no_verify):
-        resolutions = [parse_hw(r) for r in split_list(resolution)] if resolution else None
+        resolutions = parse_hw_list(resolution)
         req = EvalRequest(cam_sets=list(cams), resolutions=resolutions, split=split, scenes=split_list(scenes),
                           limit=limit, lpips=lpips, masks_dir=masks, report_dir=report, workers=workers,
                           max_image_pixels=max_image_pixels)

@@ -3,11 +3,46 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 import typer
 
-from tritool.cli.common import console, shown, split_list, user_errors
+from tritool.cli.common import console, shown, user_errors
+from tritool.cli.values import no_verify_option, split_list
+from tritool.errors import TritoolError
+
+
+def _at_least_one(n: int) -> int:
+    if n < 1:
+        raise TritoolError(f"--steps must be at least 1, got {n}")
+    return n
+
+
+def _minutes(m: float) -> float:
+    if m <= 0:
+        raise TritoolError(f"--time-budget-min must be positive, got {m}")
+    return m * 60
+
+
+def _threads(n: int) -> int:
+    from tritool.engine.threads import check_threads
+
+    return check_threads(n)
+
+
+# The typed flags and the config field each sets (with its check or unit), applied after --set, so a flag
+# wins over a --set of the same field. The field's own type checks the value (tritool.coerce).
+FIT_FLAGS: dict[str, tuple[str, Callable]] = {
+    "steps": ("train.steps", _at_least_one),
+    "threads": ("train.threads", _threads),
+    "cams": ("train.cams", str),
+    "fsq_levels": ("fsq_levels", str),  # "8,5,5,5": a list of integers
+    "val_scenes": ("train.val_scenes", split_list),
+    "lambda_depth": ("train.lambda_depth", float),
+    "time_budget_min": ("train.time_budget_s", _minutes),
+    "workers": ("train.num_workers", int),
+    "max_image_pixels": ("train.max_image_pixels", int),
+}
 
 
 def fit_cmd(
@@ -24,8 +59,7 @@ def fit_cmd(
     set_: List[str] = typer.Option([], "--set", help="Override any field: train.lr=1e-3, train.rays_per_step=4096, "
                                                       "lifting.variant=grid, encoder.backbone=resnet18."),
     device: Optional[str] = typer.Option(None, help="cpu | cuda | cuda:1 (default: cuda when available)."),
-    no_verify: bool = typer.Option(False, "--no-verify", help="Skip checking each shard against the sha256 its "
-                                   "manifest records (done once per shard before its first read)."),
+    no_verify: bool = no_verify_option(),
     time_budget_min: Optional[float] = typer.Option(None, "--time-budget-min",
                                                     help="Wall-clock budget of training: the step count is planned "
                                                          "after the warm-up and re-planned as the speed changes, so "
@@ -36,47 +70,24 @@ def fit_cmd(
     workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader processes decoding images "
                                           "(default: min(4, cores - 1) per GPU/process)."),
     max_image_pixels: Optional[int] = typer.Option(None, "--max-image-pixels",
-                                                   help="Refuse images whose header claims more pixels (default 64e6)."),
+                                                   help="Refuse images whose header claims more pixels "
+                                                        "(default: the preset's, 64,000,000)."),
 ):
     """Train the triplane autoencoder (paper §3.3: LPIPS + L1 in the paper preset, L1 in cpu-small). Ctrl-C saves a
     checkpoint; --resume continues."""
-    import json
-
-    from tritool.engine.config import get_fit_preset, override_fit
     from tritool.data.frame_shards import verifying_shards
+    from tritool.engine.config import get_fit_preset, override_fit, set_fields
     from tritool.engine.train import FitInterrupted, check_new_run, fit
-    from tritool.errors import TritoolError
 
     with user_errors(), verifying_shards(not no_verify):
-        cfg = get_fit_preset(preset)
-        overrides = list(set_)
-        if steps is not None:
-            if steps < 1:
-                raise TritoolError(f"--steps must be at least 1, got {steps}")
-            overrides.append(f"train.steps={steps}")
-        if threads is not None:
-            from tritool.engine.threads import check_threads
-
-            overrides.append(f"train.threads={check_threads(threads)}")
-        if cams is not None:
-            overrides.append(f"train.cams={json.dumps(cams)}")
-        if fsq_levels:
-            overrides.append(f"fsq_levels=[{fsq_levels}]")
-        if val_scenes:
-            overrides.append(f"train.val_scenes={json.dumps(split_list(val_scenes))}")
-        if lambda_depth is not None:
-            overrides.append(f"train.lambda_depth={lambda_depth}")
-        if time_budget_min is not None:
-            if time_budget_min <= 0:
-                raise TritoolError(f"--time-budget-min must be positive, got {time_budget_min}")
-            overrides.append(f"train.time_budget_s={time_budget_min * 60}")
-        if workers is not None:
-            overrides.append(f"train.num_workers={workers}")
-        if max_image_pixels is not None:
-            overrides.append(f"train.max_image_pixels={max_image_pixels}")
-        if resume and overrides:
+        given = {"steps": steps, "threads": threads, "cams": cams, "fsq_levels": fsq_levels or None,
+                 "val_scenes": val_scenes or None, "lambda_depth": lambda_depth, "time_budget_min": time_budget_min,
+                 "workers": workers, "max_image_pixels": max_image_pixels}
+        given = {k: v for k, v in given.items() if v is not None}
+        if resume and (set_ or given):
             console.print("[yellow]--resume continues the saved configuration; options other than --out are ignored[/]")
-        cfg = override_fit(cfg, overrides)
+        cfg = override_fit(get_fit_preset(preset), list(set_))
+        cfg = set_fields(cfg, {FIT_FLAGS[k][0]: FIT_FLAGS[k][1](v) for k, v in given.items()})
         if not resume:
             check_new_run(cfg)  # before the progress bar: a bad value is one line
         from tritool.cli.common import progress

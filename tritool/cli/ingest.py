@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-from tritool.cli.common import console, progress, shown, split_list, user_errors
+from tritool.cli.common import console, progress, shown, user_errors
+from tritool.cli.values import max_image_pixels_option, parse_part, split_list
 
 
 def ingest_cmd(
@@ -41,7 +42,7 @@ def ingest_cmd(
                                          "(default 10)."),
     max_chunk_mb: Optional[float] = typer.Option(None, help="MCAP: most decompressed chunk data held at once "
                                                  "(default 256 MB); larger chunks are refused."),
-    max_image_pixels: int = typer.Option(64_000_000, help="Images (and depth PNGs) with more pixels are refused."),
+    max_image_pixels: int = max_image_pixels_option("Images (and depth PNGs) with more pixels are refused."),
     source_option: Optional[list[str]] = typer.Option(
         None, "--source-option", "-O", help="NAME=VALUE: any option of the format's options class (README: formats), "
                                            "e.g. -O anchor_camera=CAM_FRONT_WIDE; repeat for several."),
@@ -55,7 +56,6 @@ def ingest_cmd(
 ):
     """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
     from tritool.jobs.ingest import IngestOptions, ingest
-    from tritool.jobs.units import parse_part
     from tritool.data.sources import open_source
     from tritool.errors import TritoolError
 

@@ -11,6 +11,7 @@ from typing import Optional
 import typer
 
 from tritool.cli.common import console, progress, shown, user_errors
+from tritool.cli.values import parse_hw
 
 
 def sample_data_cmd(
@@ -48,7 +49,6 @@ def sample_data_cmd(
 
     with user_errors():
         if scenario == "sample":
-            from tritool.data.dataset import parse_hw
             from tritool.synthetic import DEFAULT_IMAGE_HW, SAMPLE_FRAMES, street_scenes, write_sample_data
 
             if frames is not None and frames < 1:
@@ -72,7 +72,6 @@ def sample_data_cmd(
             return
         if scenario not in ("planning", "dgp"):
             raise TritoolError(f"--scenario must be sample, planning, physical-ai-av or dgp, got {scenario!r}")
-        from tritool.data.dataset import parse_hw
         from tritool.synthetic import CAMERA_NAMES, FRONT_CAMERAS
         from tritool.synthetic.planning import PlanningDataConfig, write_planning_data
 

@@ -9,17 +9,7 @@ import typer
 from rich.table import Table
 
 from tritool.cli.common import console, out, progress, shown, user_errors
-from tritool.errors import TritoolError
-
-
-def _triple(text: str, what: str) -> tuple[int, int, int]:
-    try:
-        vals = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        vals = ()
-    if len(vals) != 3:
-        raise TritoolError(f"{what} must be three integers like 8,8,8, got {text!r}")
-    return vals  # type: ignore[return-value]
+from tritool.cli.values import max_image_pixels_option, no_verify_option, parse_ints, parse_part
 
 
 def tokens_info_cmd(
@@ -32,7 +22,7 @@ def tokens_info_cmd(
     from tritool.tokens.budget import token_budget
 
     with user_errors():
-        g, p = _triple(grid, "--grid"), _triple(patch, "--patch")
+        g, p = parse_ints(grid, 3, "--grid", "S_x,S_y,S_z"), parse_ints(patch, 3, "--patch", "p_x,p_y,p_z")
         b = token_budget(g, p, halfplane, cams)
         t = Table(title=f"grid {','.join(map(str, g))}, patch {','.join(map(str, p))}"
                         f"{', halfplane' if halfplane else ''}, {cams} cameras")
@@ -67,12 +57,10 @@ def export_cmd(
     workers: int = typer.Option(1, help="Processes (with --engine ray: Ray actors), one scene each."),
     loader_workers: Optional[int] = typer.Option(None, "--loader-workers", help="DataLoader processes decoding "
                                                  "frames inside each (default: min(4, cores - 1); 0 with --workers > 1)."),
-    max_image_pixels: int = typer.Option(64_000_000, "--max-image-pixels",
-                                         help="Refuse images whose header claims more pixels."),
+    max_image_pixels: int = max_image_pixels_option(),
     part: str = typer.Option("1/1", help="K/N slice of the scenes (one per machine)."),
     device: str = typer.Option("cpu"),
-    no_verify: bool = typer.Option(False, "--no-verify", help="Skip checking each shard against the sha256 its "
-                                   "manifest records (done once per shard before its first read)."),
+    no_verify: bool = no_verify_option(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo scenes that --out holds from another checkpoint, "
                                    "data or options (default: refuse, naming the option that differs)."),
     engine: str = typer.Option("local", help="local (this machine's processes) | ray (a pool of --workers Ray "
@@ -83,7 +71,6 @@ def export_cmd(
                                          "(with --device cuda)."),
 ):
     """Encode every frame into a triplane and write token shards + tokens_manifest.json."""
-    from tritool.jobs.units import parse_part
     from tritool.jobs.export_tokens import ExportOptions, export_tokens
 
     with user_errors():
@@ -91,7 +78,7 @@ def export_cmd(
             from tritool.jobs.ray_units import require_absolute
 
             require_absolute(ray_address, RUN=run_dir, **{"--data": data, "--out": out_dir})
-        opts = ExportOptions(patch=_triple(patch, "--patch"), halfplane=halfplane, mode=mode, dtype=dtype, cams=cams,
+        opts = ExportOptions(patch=parse_ints(patch, 3, "--patch", "p_x,p_y,p_z"), halfplane=halfplane, mode=mode, dtype=dtype, cams=cams,
                              split=split, past_s=past_s, future_s=future_s, traj_rate_hz=traj_rate,
                              traj_tolerance_ms=traj_tolerance_ms, workers=workers, part=parse_part(part),
                              device=device, verify=not no_verify, overwrite=overwrite,

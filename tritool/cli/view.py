@@ -10,7 +10,8 @@ from typing import Optional
 
 import typer
 
-from tritool.cli.common import console, progress, shown, split_list, user_errors
+from tritool.cli.common import console, progress, shown, user_errors
+from tritool.cli.values import max_image_pixels_option, no_verify_option, parse_hw, split_list
 
 
 def view_cmd(
@@ -31,14 +32,11 @@ def view_cmd(
     web_port: Optional[int] = typer.Option(None, "--web-port",
                                            help="--serve: the web viewer's port (default: a free one)."),
     device: str = typer.Option("cpu", help="cpu | cuda (with --run)"),
-    no_verify: bool = typer.Option(False, "--no-verify", help="Skip checking each shard against the sha256 its "
-                                   "manifest records."),
-    max_image_pixels: int = typer.Option(64_000_000, "--max-image-pixels",
-                                         help="Refuse images whose header claims more pixels."),
+    no_verify: bool = no_verify_option(),
+    max_image_pixels: int = max_image_pixels_option(),
 ):
     """Write a Rerun recording of the rig, images and depth on the frames' timeline (with --run: reconstructions
     and the triplane in 3D; with --tokens: trajectories), and optionally open it."""
-    from tritool.data.dataset import parse_hw
     from tritool.data.frame_shards import verifying_shards
     from tritool.errors import TritoolError
     from tritool.store.folder import check_output_file

@@ -67,17 +67,6 @@ def resolve_cameras(rig: list[str], spec: str | int | list[str] | None) -> list[
     return names
 
 
-def parse_hw(text: str) -> tuple[int, int]:
-    """'320x512' -> (320, 512), with a clear error for '0x10' or 'abc'."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise TritoolError(f"resolution {text!r} must look like HxW, e.g. 320x512") from None
-    if h <= 0 or w <= 0:
-        raise TritoolError(f"resolution {text!r}: height and width must be positive")
-    return h, w
-
-
 # ------------------------------------------------------------------------------------------ undistortion
 
 

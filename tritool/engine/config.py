@@ -99,3 +99,26 @@ def override_fit(cfg: FitConfig, overrides: list[str]) -> FitConfig:
             model_over.append(o[len("model."):] if key.startswith("model.") else o)
     return FitConfig(model=apply_overrides(cfg.model, model_over) if model_over else cfg.model,
                      train=build(TrainConfig, train, "train"), preset=cfg.preset)
+
+
+def set_fields(cfg: FitConfig, values: dict) -> FitConfig:
+    """Copy of cfg with typed values by field path ('train.steps', 'fsq_levels', 'model.lifting.variant'; model
+    is the default root), each coerced and checked as every config value is (tritool.coerce); no text round
+    trip. What fit's typed flags set (cli/fit.py FIT_FLAGS)."""
+    from tritool.errors import TritoolError
+
+    train = dataclasses.asdict(cfg.train)
+    model = config_to_dict(cfg.model)
+    for key, value in values.items():
+        path = key.split(".")
+        if path[0] == "train":
+            node, path = train, path[1:]
+        else:
+            node, path = model, path[1:] if path[0] == "model" else path
+        for part in path[:-1]:
+            node = node.get(part) if isinstance(node, dict) else None
+        if not isinstance(node, dict) or path[-1] not in node:
+            raise TritoolError(f"no config field {key!r}")
+        node[path[-1]] = value
+    return FitConfig(model=config_from_dict(model, type(cfg.model)) if model != config_to_dict(cfg.model) else cfg.model,
+                     train=build(TrainConfig, train, "train"), preset=cfg.preset)

@@ -19,16 +19,6 @@ from tritool.data.sources import Unit
 from tritool.errors import TritoolError
 
 
-def parse_part(text: str) -> tuple[int, int]:
-    try:
-        k, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise TritoolError(f"--part must look like K/N (e.g. 2/8), got {text!r}") from None
-    if not (n >= 1 and 1 <= k <= n):
-        raise TritoolError(f"--part {text}: need 1 <= K <= N")
-    return k, n
-
-
 def select_part(units: list[Unit], part: tuple[int, int], what: str = "units") -> list[Unit]:
     """Every N-th unit from the K-th on; a slice with none (K > number of units) is refused."""
     k, n = part
