@@ -3,10 +3,10 @@
 Runs the same `tritool` commands a user would type (printed before each runs), and skips steps whose
 outputs already exist, so a killed demo resumes where it stopped.
 
-fit runs under a wall-clock budget (DEMO_FIT_BUDGET_MIN): on this project's machine ~1,900 cpu-small steps
-fit (0.30 s/step, measured 2026-12-16) and the demo takes ~11.5 minutes; on a machine 2-3x slower (0.5-0.7 s/step) the
-budget plans the step count after the warm-up and re-plans it as the speed changes (~800-1,100 steps by the
-budget's arithmetic, an estimate) so that the whole demo stays under 15 minutes (ingest, eval-recon and export: 2-3 minutes there, also estimated).
+fit runs under a wall-clock budget (DEMO_FIT_BUDGET_MIN) so that the whole demo stays under 15 minutes on a
+machine 2-3x slower than this project's: the budget plans the step count after the warm-up and re-plans it as
+the speed changes (~1,900 cpu-small steps fit on this project's machine, ~800-1,100 on the slower one; the
+measurements are in docs/decisions.md, "The demo's fit budget").
 """
 
 from __future__ import annotations

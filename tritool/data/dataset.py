@@ -84,7 +84,8 @@ def _distortion(cam: CameraImage) -> tuple[str, tuple[float, ...]] | None:
 
 
 def is_distorted(cam: CameraImage) -> bool:
-    """True when load_views undistorts this camera's image (a non-zero plumb_bob / equidistant distortion)."""
+    """True when load_views remaps this camera's image: a non-zero plumb_bob / equidistant distortion, or an
+    f-theta camera (always: its image is remapped to the pinhole K chosen at ingest)."""
     return _distortion(cam) is not None
 
 

@@ -50,7 +50,7 @@ def check_eval_memory(resolutions, enc_hw, cam_sets, n_cams: int, frames: int, w
                       limit: int | None = None) -> None:
     """Refuse, in one line with the size it would need, a request whose arrays cannot fit this machine's
     memory (`limit`, default: physical memory) or an image OpenCV cannot hold, before anything is allocated
-    (a 100000x100000 render was a cv2.error traceback asking for 30 GB)."""
+    (else a huge request fails deep inside OpenCV or the allocator with a traceback, not one line)."""
     limit = physical_memory_bytes() if limit is None else limit
     need = eval_memory_bytes(resolutions, enc_hw, cam_sets, n_cams, frames, workers, report)
     if limit is not None and need > limit:

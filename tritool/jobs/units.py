@@ -52,8 +52,8 @@ def _resolved(record):
     return record.result() if isinstance(record, Future) else record
 
 
-# Units that may still be finishing (last writes, fsync, part record) while the next is read. One hid the
-# last writes but not the fsync of one-frame units (40 of them: 0.13 s against 0.10 s with two, A/B).
+# Units that may still be finishing (last writes, fsync, part record) while the next is read: one hides the
+# last writes but not the fsync of one-frame units (40 of them: 0.13 s against 0.10 s with two).
 UNITS_BEHIND = 2
 
 

@@ -2,7 +2,8 @@
 
 Queries are triplane grid locations: their ego positions come from the scene parametrisation
 (tritool.geometry.grid) and their content starts as a learned projection of a sinusoidal encoding of
-the normalised grid location. Each query attends to the image features through `sets` repetitions of
+the normalised grid location (plus, with `learned_queries`, a learned embedding per query, zero at the
+start: a departure from SPEC §3, see the README). Each query attends to the image features through `sets` repetitions of
 
     per-image deformable attention  -> one value per (query, camera that sees it)
     cross-image attention           -> fuse those values over the cameras that see the query
