@@ -70,7 +70,8 @@ def run_case(case: dict) -> dict:
 
     torch.set_num_threads(case["threads"])
     from tritool.model.autoencoder import TriplaneAutoencoder
-    from tritool.model.presets import get_preset, parameter_counts
+    from tritool.model.autoencoder import parameter_counts
+    from tritool.model.presets import get_preset
 
     dev = torch.device(case["device"])
     cuda = dev.type == "cuda"

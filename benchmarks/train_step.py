@@ -144,7 +144,7 @@ def run_case(case: dict) -> dict:
     from tritool.model.render.rays import select_rays
     from tritool.errors import TritoolError
     from tritool.model.losses import ReconstructionLoss
-    from tritool.model.presets import parameter_counts
+    from tritool.model.autoencoder import parameter_counts
 
     matmul_s = harness_matmul_s(dev)
 

@@ -38,7 +38,6 @@ def test_store_is_a_leaf(found):
     assert beyond == []
 
 
-@pytest.mark.xfail(reason="presets <-> autoencoder until parameter_counts moves", strict=True)
 def test_no_import_loops(found):
     assert loops(found) == []
 

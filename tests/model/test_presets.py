@@ -18,8 +18,8 @@ from tritool.model.presets import (
     config_from_dict,
     config_to_dict,
     get_preset,
-    parameter_counts,
 )
+from tritool.model.autoencoder import parameter_counts
 
 
 def test_paper_preset_matches_the_paper():

@@ -102,3 +102,15 @@ class TriplaneAutoencoder(nn.Module):
 
     def forward(self, images, K, T_ego_cam, origins, dirs) -> dict[str, torch.Tensor]:
         return self.render(self.encode(images, K, T_ego_cam), origins, dirs)
+
+
+def parameter_counts(model_or_cfg) -> dict[str, int]:
+    """Parameter counts per part of a TriplaneAutoencoder (or of the one a ModelConfig builds):
+    encoder, lifting, renderer (decoder + background), fsq, total. A part the model lacks counts 0."""
+    model = TriplaneAutoencoder(model_or_cfg) if isinstance(model_or_cfg, ModelConfig) else model_or_cfg
+    counts: dict[str, int] = {}
+    for part in ("encoder", "lifting", "renderer", "fsq"):
+        m = getattr(model, part, None)
+        counts[part] = 0 if m is None else sum(p.numel() for p in m.parameters())
+    counts["total"] = sum(p.numel() for p in model.parameters())
+    return counts

@@ -227,20 +227,3 @@ def parse_value(raw: str):
         return json.loads(raw)
     except json.JSONDecodeError:
         return raw
-
-
-# --------------------------------------------------------------------------------------------- sizes
-
-
-def parameter_counts(model_or_cfg) -> dict[str, int]:
-    """Parameter counts per part of a TriplaneAutoencoder (or of the one a ModelConfig builds):
-    encoder, lifting, renderer (decoder + background), fsq, total. A part the model lacks counts 0."""
-    from tritool.model.autoencoder import TriplaneAutoencoder
-
-    model = TriplaneAutoencoder(model_or_cfg) if isinstance(model_or_cfg, ModelConfig) else model_or_cfg
-    counts: dict[str, int] = {}
-    for part in ("encoder", "lifting", "renderer", "fsq"):
-        m = getattr(model, part, None)
-        counts[part] = 0 if m is None else sum(p.numel() for p in m.parameters())
-    counts["total"] = sum(p.numel() for p in model.parameters())
-    return counts
