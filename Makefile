@@ -43,7 +43,7 @@ test: venv weights ray-extra
 	TRITOOL_REQUIRE_RAY=1 TRITOOL_LPIPS_SDIST=$(if $(wildcard $(SDIST)),$(CURDIR)/$(SDIST),) $(PY) -m pytest
 
 sample-data: venv
-	$(TRI) sample-data --out sample_data
+	$(TRI) sample-data street --out sample_data
 
 demo: venv weights
 	$(PY) -m tritool.demo --out $(DEMO)

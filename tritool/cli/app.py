@@ -9,9 +9,9 @@ import typer
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Multi-camera driving logs -> Arrow shards -> triplane autoencoder -> tokens.")
 
-# (verb, module, function): modules import lazily so `tritool --help` stays fast.
+# (verb, module, function or sub-command group): modules import lazily so `tritool --help` stays fast.
 VERBS = [
-    ("sample-data", "tritool.cli.sample_data", "sample_data_cmd"),
+    ("sample-data", "tritool.cli.sample_data", "sample_app"),
     ("ingest", "tritool.cli.ingest", "ingest_cmd"),
     ("merge-manifests", "tritool.cli.ingest", "merge_cmd"),
     ("inspect", "tritool.cli.inspect", "inspect_cmd"),
@@ -29,7 +29,11 @@ for verb, module, func in VERBS:
         if e.name == module:
             continue  # verb not built yet
         raise
-    app.command(verb)(getattr(mod, func))
+    obj = getattr(mod, func)
+    if isinstance(obj, typer.Typer):
+        app.add_typer(obj, name=verb)
+    else:
+        app.command(verb)(obj)
 
 try:
     from tritool.cli.bench import bench_app

@@ -1,4 +1,4 @@
-"""The planning set on demand: `tritool sample-data --scenario planning --out DIR` (never committed).
+"""The planning set on demand: `tritool sample-data planning --out DIR` (never committed).
 
     DIR/nuscenes/        the scenes in the nuScenes v1.0 layout (`tritool ingest DIR/nuscenes --out SHARDS`);
                          each scene's description names its scenario
