@@ -176,8 +176,9 @@ def draw(found: list[Import], out: Path) -> list[Path]:
     pos = {}
     width = max(len(r) for r in LAYERS)
     for y, rooms in enumerate(LAYERS):
+        shift = 0.0 if len(rooms) > 1 else (1.6 if y % 2 else -1.6)  # single rooms zigzag: arrows stay apart
         for k, r in enumerate(rooms):
-            pos[r] = ((k + 0.5) * width / len(rooms) * 2.2, y * 1.6)
+            pos[r] = ((k + 0.5) * width / len(rooms) * 2.2 + shift, y * 1.6)
     fig, ax = plt.subplots(figsize=(11, 13))
     edges = room_edges(found)
     for (a, b), n in sorted(edges.items()):
@@ -186,8 +187,8 @@ def draw(found: list[Import], out: Path) -> list[Path]:
         (x0, y0), (x1, y1) = pos[a], pos[b]
         same = y0 == y1
         ax.add_patch(FancyArrowPatch((x0, y0 - 0.28), (x1, y1 + 0.28) if not same else (x1, y1 - 0.28),
-                                     arrowstyle="-|>", mutation_scale=9, lw=0.4 + 0.25 * min(n, 12) ** 0.5,
-                                     color="tab:red" if LAYER_OF[b] > LAYER_OF[a] else "0.45", alpha=0.55,
+                                     arrowstyle="-|>", mutation_scale=8, lw=0.3 + 0.2 * min(n, 12) ** 0.5,
+                                     color="tab:red" if LAYER_OF[b] > LAYER_OF[a] else "0.4", alpha=0.45,
                                      connectionstyle="arc3,rad=0.35" if same else "arc3,rad=0.06",
                                      shrinkA=2, shrinkB=2))
     for r, (x, y) in pos.items():
