@@ -15,7 +15,8 @@ def _files(root):
 def test_sub_command_and_deprecated_scenario_write_the_same(tmp_path):
     new = runner.invoke(app, ["sample-data", "physical-ai-av", "--out", str(tmp_path / "a"), "--seed", "3"])
     assert new.exit_code == 0 and "deprecated" not in new.output, new.output
-    old = runner.invoke(app, ["sample-data", "--scenario", "physical-ai-av", "--out", str(tmp_path / "b"), "--seed", "3"])
+    old = runner.invoke(app, ["sample-data", "--scenario", "physical-ai-av", "--out", str(tmp_path / "b"),
+                              "--seed", "3"])
     assert old.exit_code == 0, old.output
     notes = [line for line in old.output.splitlines() if "deprecated" in line]
     assert notes == ["note: --scenario is deprecated; use `tritool sample-data physical-ai-av`"]

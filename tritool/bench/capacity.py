@@ -535,8 +535,8 @@ def markdown(result: dict) -> str:
     """capacity.md: the ladder table, the losses, per camera PSNR, where the content lies."""
     res, st, tok = result["resolutions"], result["stages"], result["tokens"]
     lines = [f"# Capacity ladder: {printable(result['data'])}", "",
-             f"preset `{printable(result['preset'])}`" + (f" with `{' '.join(printable(o) for o in result['overrides'])}`"
-                                                          if result["overrides"] else "")
+             f"preset `{printable(result['preset'])}`"
+             + (f" with `{' '.join(printable(o) for o in result['overrides'])}`" if result["overrides"] else "")
              + f"; grid {'x'.join(map(str, result['grid']))}, D_f {result['feat_dim']}: "
              f"**{result['triplane_floats']:,} floats** per frame (the images hold "
              + ", ".join(f"{v:,} at {k}" for k, v in result["image_floats_per_frame"].items())

@@ -114,8 +114,9 @@ def encode_anchors(ckpt: Path, shards: Path, scenes: list[dict], out: Path, log,
                         run=lambda resume: _encode_anchors(ckpt, ck_sha, key, shards, scenes, out, log, lift_state))
 
 
-ANCHOR_COLUMNS = ("scene", "scenario", "group", "frame_index", "timestamp_ns", "maneuver_start_s", "xy", "yaw", "objects",
-                  "objects_valid", "features", "planes_xy", "planes_xz", "planes_yz", "K", "T_ego_cam", "lift_state")
+ANCHOR_COLUMNS = ("scene", "scenario", "group", "frame_index", "timestamp_ns", "maneuver_start_s", "xy", "yaw",
+                  "objects", "objects_valid", "features", "planes_xy", "planes_xz", "planes_yz", "K", "T_ego_cam",
+                  "lift_state")
 
 
 def _encode_anchors(ckpt: Path, ck_sha: str, key: str, shards: Path, scenes: list[dict], out: Path, log,

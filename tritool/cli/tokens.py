@@ -78,7 +78,8 @@ def export_cmd(
             from tritool.jobs.ray_units import require_absolute
 
             require_absolute(ray_address, RUN=run_dir, **{"--data": data, "--out": out_dir})
-        opts = ExportOptions(patch=parse_ints(patch, 3, "--patch", "p_x,p_y,p_z"), halfplane=halfplane, mode=mode, dtype=dtype, cams=cams,
+        opts = ExportOptions(patch=parse_ints(patch, 3, "--patch", "p_x,p_y,p_z"), halfplane=halfplane, mode=mode,
+                             dtype=dtype, cams=cams,
                              split=split, past_s=past_s, future_s=future_s, traj_rate_hz=traj_rate,
                              traj_tolerance_ms=traj_tolerance_ms, workers=workers, part=parse_part(part),
                              device=device, verify=not no_verify, overwrite=overwrite,

@@ -228,8 +228,9 @@ def _plan(run, data: Path, req: EvalRequest, device) -> _Plan:
         lpips_fn = build_lpips("alex").to(device).eval()
     return _Plan(ds, tuple(cfg.model.image_hw), cam_sets, all_cams, resolutions, split, refs, mean_scenes,
                  train_mean_colours(ds, all_cams, mean_scenes, max_pixels=req.max_image_pixels),
-                 _load_masks(req.masks_dir, all_cams), triplane_floats(run.model.grid_spec.shape, run.model.cfg.feat_dim),
-                 lpips_fn, previous_frame_refs(ds, refs))
+                 _load_masks(req.masks_dir, all_cams),
+                 triplane_floats(run.model.grid_spec.shape, run.model.cfg.feat_dim), lpips_fn,
+                 previous_frame_refs(ds, refs))
 
 
 def _score_frames(run, plan: _Plan, req: EvalRequest, device, on_progress, on_render):

@@ -39,7 +39,8 @@ def summary_table(summary: list[dict], split: str) -> Table:
         t.add_column(col)
     for e in summary:
         row = [e["cam_set"], e["resolution"], method_label(e),
-               f"{number(e['psnr_mean'], 2)} ± {number(e['psnr_std'], 2)}", f"{number(e['ssim_mean'], 4)} ± {number(e['ssim_std'], 4)}"]
+               f"{number(e['psnr_mean'], 2)} ± {number(e['psnr_std'], 2)}",
+               f"{number(e['ssim_mean'], 4)} ± {number(e['ssim_std'], 4)}"]
         if with_lpips:
             row.append(f"{number(e['lpips_mean'], 4)} ± {number(e['lpips_std'], 4)}")
         row.append(str(e["frames"]))
@@ -65,7 +66,8 @@ def per_camera_table(summary: list[dict]) -> Table:
         if e["method"] != "triplane":
             continue
         for cam, m in e["per_camera"].items():
-            t.add_row(*map(_cell, (e["cam_set"], e["resolution"], cam, number(m["psnr_mean"], 2), number(m["ssim_mean"], 4))))
+            t.add_row(*map(_cell, (e["cam_set"], e["resolution"], cam, number(m["psnr_mean"], 2),
+                                   number(m["ssim_mean"], 4))))
     return t
 
 

@@ -1,9 +1,9 @@
 """Shard writing: size-limited Arrow IPC files under temp names, renamed when complete, hashed as they grow.
 
 `ShardWriter` writes one unit's rows (the caller's Arrow schema and row function: frames,
-`tritool.data.schema.FrameShardWriter`; tokens, export-tokens') into `<unit>-NNNNN.arrow`; each shard is fsynced by its writer's thread once renamed, without the
-unit waiting for it; `sync_files` fsyncs a run's shards and part records together (cheap by then) before
-the manifest is written. `sha256_file` is the one file hash every reader and writer uses.
+`tritool.data.schema.FrameShardWriter`; tokens, export-tokens') into `<unit>-NNNNN.arrow`; each shard is
+fsynced by its writer's thread once renamed, without the unit waiting for it; `sync_files` fsyncs a run's
+shards and part records together (cheap by then) before the manifest is written. `sha256_file` is the one file hash every reader and writer uses.
 """
 
 from __future__ import annotations
