@@ -8,13 +8,13 @@ import pytest
 
 from tests.data.io_frames import CAMS, make_frames
 from tritool.data.frame import Frame
-from tritool.data.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.jobs.ingest import IngestOptions, ingest
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.base import BadRecord
 from tritool.data.sources.mcap.camera import topic_kind
 from tritool.data.sources.mcap.source import McapOptions, McapSource
-from tritool.synthetic.write_mcap import write_mcap
+from tritool.data.sources.mcap.write import write_mcap
 from tritool.geometry import camera
 from tritool.geometry.se3 import invert_T
 

@@ -10,12 +10,12 @@ from typer.testing import CliRunner
 
 from tests.data.io_frames import Rz, make_frames
 from tritool.cli.app import app
-from tritool.data.ingest import IngestOptions, ingest
-from tritool.data.shards import ShardSet
+from tritool.jobs.ingest import IngestOptions, ingest
+from tritool.data.frame_shards import ShardSet
 from tritool.data.sources import open_source
 from tritool.data.sources.mcap.tf import choose_vehicle_frame
 from tritool.data.sources.mcap.tf_tree import TfTree
-from tritool.synthetic.write_mcap import write_mcap
+from tritool.data.sources.mcap.write import write_mcap
 from tritool.errors import TritoolError
 from tritool.geometry.se3 import make_T
 

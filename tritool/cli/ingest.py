@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-from tritool.cli.common import console, progress, shown, split_list, user_errors
+from tritool.cli.common import console, progress, shown, user_errors
+from tritool.cli.values import max_image_pixels_option, parse_part, split_list
 
 
 def ingest_cmd(
@@ -41,7 +42,7 @@ def ingest_cmd(
                                          "(default 10)."),
     max_chunk_mb: Optional[float] = typer.Option(None, help="MCAP: most decompressed chunk data held at once "
                                                  "(default 256 MB); larger chunks are refused."),
-    max_image_pixels: int = typer.Option(64_000_000, help="Images (and depth PNGs) with more pixels are refused."),
+    max_image_pixels: int = max_image_pixels_option("Images (and depth PNGs) with more pixels are refused."),
     source_option: Optional[list[str]] = typer.Option(
         None, "--source-option", "-O", help="NAME=VALUE: any option of the format's options class (README: formats), "
                                            "e.g. -O anchor_camera=CAM_FRONT_WIDE; repeat for several."),
@@ -54,8 +55,7 @@ def ingest_cmd(
     cpus_per_unit: float = typer.Option(1.0, "--cpus-per-unit", help="--engine ray: CPUs reserved per unit."),
 ):
     """Multi-camera logs -> sharded Arrow files + manifest (resumable; safe to kill)."""
-    from tritool.data.ingest import IngestOptions, ingest
-    from tritool.store.units import parse_part
+    from tritool.jobs.ingest import IngestOptions, ingest
     from tritool.data.sources import open_source
     from tritool.errors import TritoolError
 
@@ -129,7 +129,7 @@ def merge_cmd(
     import shlex
     import sys
 
-    from tritool.data.ingest import merge_manifests
+    from tritool.jobs.ingest import merge_manifests
 
     with user_errors():
         m = merge_manifests(dirs, out, shlex.join(["tritool", *sys.argv[1:]]), val_fraction, split_list(val_scenes))

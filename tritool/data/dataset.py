@@ -27,7 +27,7 @@ import torch
 
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS, decode_depth, decode_rgb, jpeg_reduction
-from tritool.data.shards import ShardSet
+from tritool.data.frame_shards import ShardSet
 from tritool.errors import TritoolError
 from tritool.geometry.camera import (FTHETA_COEFFS, ftheta_project, pixel_grid, resize_intrinsics,
                                      scale_intrinsics)
@@ -67,17 +67,6 @@ def resolve_cameras(rig: list[str], spec: str | int | list[str] | None) -> list[
     return names
 
 
-def parse_hw(text: str) -> tuple[int, int]:
-    """'320x512' -> (320, 512), with a clear error for '0x10' or 'abc'."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise TritoolError(f"resolution {text!r} must look like HxW, e.g. 320x512") from None
-    if h <= 0 or w <= 0:
-        raise TritoolError(f"resolution {text!r}: height and width must be positive")
-    return h, w
-
-
 # ------------------------------------------------------------------------------------------ undistortion
 
 
@@ -95,7 +84,8 @@ def _distortion(cam: CameraImage) -> tuple[str, tuple[float, ...]] | None:
 
 
 def is_distorted(cam: CameraImage) -> bool:
-    """True when load_views undistorts this camera's image (a non-zero plumb_bob / equidistant distortion)."""
+    """True when load_views remaps this camera's image: a non-zero plumb_bob / equidistant distortion, or an
+    f-theta camera (always: its image is remapped to the pinhole K chosen at ingest)."""
     return _distortion(cam) is not None
 
 
@@ -359,7 +349,7 @@ class FrameDataset(torch.utils.data.Dataset):
 def auto_workers() -> int:
     """DataLoader workers when none are asked for: one core per process stays with the training step,
     up to 4 decode (0 on a one-core machine); under torchrun the machine's cores are split between ranks."""
-    from tritool.engine.threads import cores_per_process
+    from tritool.machine import cores_per_process
 
     return max(0, min(4, cores_per_process() - 1))
 
@@ -407,7 +397,7 @@ def worker_context():
     """Workers start from a forkserver: a fresh interpreter that has imported the data path and never ran a
     thread pool, forked per worker. Forking the caller instead copies its OpenCV / OpenMP pools mid-state:
     a forked worker hung in cv2.setNumThreads (pthread_cond_destroy on a pool condition the parent's threads
-    held), as export-tokens' scene processes did in torch's first parallel op (store/units.run_units)."""
+    held), as export-tokens' scene processes did in torch's first parallel op (jobs/units.run_units)."""
     import multiprocessing
 
     ctx = multiprocessing.get_context("forkserver")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from tritool.coerce import build
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
 from tritool.model.presets import (ModelConfig, apply_overrides, config_from_dict, config_to_dict, get_preset,
                                    parse_value)
@@ -33,7 +34,7 @@ class TrainConfig:
     num_workers: int | None = None  # DataLoader processes decoding images; None: automatic (dataset.auto_workers)
     cams: str = "all"
     val_scenes: list[str] | None = None  # held out besides the manifest's val split (see train.run_scenes)
-    time_budget_s: float | None = None  # wall-clock budget of the training loop; plans the step count (budget.py)
+    time_budget_s: float | None = None  # wall-clock budget of the training loop; plans the step count (time_budget.py)
     threads: int | None = None  # intra-op threads; None: chosen at the start (engine/threads.py); runs record theirs
     motion_compensation: bool = True  # each camera at its own image's ego pose, in the frame's reference ego frame
     max_image_pixels: int | None = DEFAULT_MAX_IMAGE_PIXELS  # decoding refuses images whose header claims more
@@ -75,7 +76,8 @@ def fit_config_to_dict(cfg: FitConfig) -> dict:
 def fit_config_from_dict(d: dict) -> FitConfig:
     # Runs saved before the switch existed trained with every camera at the frame's ego pose: keep that.
     train = {"motion_compensation": False, **d["train"]}
-    return FitConfig(model=config_from_dict(d["model"]), train=TrainConfig(**train), preset=d.get("preset", "?"))
+    return FitConfig(model=config_from_dict(d["model"]), train=build(TrainConfig, train, "train"),
+                     preset=d.get("preset", "?"))
 
 
 def override_fit(cfg: FitConfig, overrides: list[str]) -> FitConfig:
@@ -96,4 +98,27 @@ def override_fit(cfg: FitConfig, overrides: list[str]) -> FitConfig:
         else:
             model_over.append(o[len("model."):] if key.startswith("model.") else o)
     return FitConfig(model=apply_overrides(cfg.model, model_over) if model_over else cfg.model,
-                     train=TrainConfig(**train), preset=cfg.preset)
+                     train=build(TrainConfig, train, "train"), preset=cfg.preset)
+
+
+def set_fields(cfg: FitConfig, values: dict) -> FitConfig:
+    """Copy of cfg with typed values by field path ('train.steps', 'fsq_levels', 'model.lifting.variant'; model
+    is the default root), each coerced and checked as every config value is (tritool.coerce); no text round
+    trip. What fit's typed flags set (cli/fit.py FIT_FLAGS)."""
+    from tritool.errors import TritoolError
+
+    train = dataclasses.asdict(cfg.train)
+    model = config_to_dict(cfg.model)
+    for key, value in values.items():
+        path = key.split(".")
+        if path[0] == "train":
+            node, path = train, path[1:]
+        else:
+            node, path = model, path[1:] if path[0] == "model" else path
+        for part in path[:-1]:
+            node = node.get(part) if isinstance(node, dict) else None
+        if not isinstance(node, dict) or path[-1] not in node:
+            raise TritoolError(f"no config field {key!r}")
+        node[path[-1]] = value
+    return FitConfig(model=config_from_dict(model, type(cfg.model)) if model != config_to_dict(cfg.model) else cfg.model,
+                     train=build(TrainConfig, train, "train"), preset=cfg.preset)

@@ -40,12 +40,12 @@ from tritool.data.dataset import (frame_inputs, is_distorted, load_views, refere
                                   size_key)
 from tritool.data.frame import CameraImage, Frame
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS, check_encoded, encode_jpeg, encode_png
-from tritool.data.shards import ShardSet, manifest_hash
-from tritool.engine.evaluate import SSIM_MIN_SIDE  # below it SSIM is not logged
+from tritool.data.frame_shards import ShardSet, manifest_hash
 from tritool.errors import TritoolError
 from tritool.geometry.camera import K_pixel_corner_origin
 from tritool.metrics.image import psnr, ssim
 from tritool.metrics.report import abs_error_u8, pca_basis, pca_colours, to_u8
+from tritool.metrics.scoring import SSIM_MIN_SIDE  # below it SSIM is not logged
 from tritool.view import planes as tri
 from tritool.view.blueprint import blueprint, eye_for_grid
 from tritool.view.entities import Paths
@@ -142,7 +142,7 @@ def select_frames(refs: list, spec: str | None, scene: str) -> list:
 def load_trajectories(tokens: Path, ds: ShardSet) -> tuple[dict, int]:
     """{(scene, frame_index): (xy (S, 2), valid (S,))} of a token export, and its past_steps. The export must
     come from these shards (its source manifest hash)."""
-    from tritool.tokens.dataset import TokenDataset
+    from tritool.tokens.reader import TokenDataset
 
     td = TokenDataset(tokens)
     m = td.manifest

@@ -20,21 +20,21 @@ from tritool import __version__
 from tritool.atomic import write_json_atomic
 from tritool.data.dataset import frame_loader, resolve_cameras
 from tritool.data.images import DEFAULT_MAX_IMAGE_PIXELS
-from tritool.data.shards import ShardSet, manifest_hash
+from tritool.data.frame_shards import ShardSet, manifest_hash
+from tritool.data.sources.base import Unit
+from tritool.engine.checkpoint import load_run
 from tritool.errors import TritoolError
+from tritool.jobs.runner import check_engine, unit_runner
+from tritool.jobs.units import select_part
 from tritool.model.triplane import PLANES
 from tritool.store.folder import clear_stale_tmp, writes_output_folder
 from tritool.store.parts import check_other_parts, other_parts, part_path, read_part, write_part
-from tritool.store.units import check_engine, select_part, unit_runner
 from tritool.store.writer import ShardWriter, sha256_file
 from tritool.tokens.encode import encode_frames, token_arrays
 from tritool.tokens.patchify import TokenLayout
+from tritool.tokens.schema import TOKENS_FORMAT, TOKENS_MANIFEST, TOKENS_VERSION, token_schema
 from tritool.tokens.trajectory import (DEFAULT_DT_NS, INTERPOLATION, TOLERANCE_RULE, default_tolerance_ns,
                                        frame_rate_hz, sample_trajectory)
-
-TOKENS_FORMAT = "tritool-tokens"
-TOKENS_VERSION = 1
-TOKENS_MANIFEST = "tokens_manifest.json"
 
 
 @dataclass
@@ -90,30 +90,6 @@ def export_fingerprint(opts: ExportOptions, cams: list[str], traj: TrajectorySpe
     fp.update(format=f"{TOKENS_FORMAT}/{TOKENS_VERSION}", cams=list(cams), trajectory=asdict(traj),
               checkpoint_sha256=checkpoint_sha256, source_manifest_sha256=source_manifest_sha256)
     return fp
-
-
-def token_schema(layout: TokenLayout, mode: str, dtype: str, steps: int) -> pa.Schema:
-    value = pa.float16() if dtype == "float16" else pa.float32()
-    fields = [
-        pa.field("scene", pa.string(), nullable=False),
-        pa.field("frame_index", pa.int32(), nullable=False),
-        pa.field("timestamp_ns", pa.int64(), nullable=False),
-        pa.field("T_world_ego", pa.list_(pa.float64(), 16), nullable=False),
-        pa.field("cameras", pa.list_(pa.string()), nullable=False),
-    ]
-    counts = layout.counts()
-    for p in PLANES:
-        if mode == "continuous":
-            fields.append(pa.field(f"tokens_{p}", pa.list_(value, counts[p] * layout.feature_dim(p)), nullable=False))
-        else:
-            _, _, _, pi, pj = layout.plane(p)
-            fields.append(pa.field(f"codes_{p}", pa.list_(pa.int32(), counts[p] * pi * pj), nullable=False))
-    fields += [
-        pa.field("traj_xy", pa.list_(pa.float64(), 2 * steps), nullable=False),
-        pa.field("traj_yaw", pa.list_(pa.float64(), steps), nullable=False),
-        pa.field("traj_valid", pa.list_(pa.bool_(), steps), nullable=False),
-    ]
-    return pa.schema(fields, metadata={"format": TOKENS_FORMAT, "format_version": str(TOKENS_VERSION)})
 
 
 @dataclass
@@ -245,8 +221,6 @@ def _actor_model(checkpoint: str, checkpoint_sha256: str, threads: int):
     """An export actor's (model, cfg), loaded once per actor from the checkpoint file (weights_only, as
     load_run always loads), with torch's thread count pinned to the local run's: the token bytes depend on
     it. The file must still be the one the driver fingerprinted."""
-    from tritool.engine.checkpoint import load_run
-
     torch.set_num_threads(threads)
     if sha256_file(Path(checkpoint)) != checkpoint_sha256:
         raise TritoolError("checkpoint changed since this export started (its sha256 differs)", checkpoint)
@@ -254,59 +228,26 @@ def _actor_model(checkpoint: str, checkpoint_sha256: str, threads: int):
     return run.model, run.cfg
 
 
-@writes_output_folder("out_dir", TOKENS_MANIFEST, TOKENS_FORMAT)  # checked, locked, stale temp files removed
-def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
-                  progress: Callable[[str, int, int], None] | None = None) -> dict:
-    from tritool.data.sources.base import Unit
-    from tritool.engine.checkpoint import load_run
-
-    run = load_run(run_dir, "cpu")
-    model, cfg, ckpt = run.model, run.cfg, run.path
-    layout = TokenLayout(model.grid_spec.shape, tuple(opts.patch), opts.halfplane, cfg.model.feat_dim)
-    layout.counts()  # raises a clear error now for a patch size that does not divide a plane
-    if opts.mode not in ("continuous", "discrete"):
-        raise TritoolError(f"--mode must be continuous or discrete, got {opts.mode!r}")
-    if opts.mode == "discrete" and model.fsq is None:
-        raise TritoolError("--mode discrete needs a model trained with FSQ (tritool fit --fsq-levels 8,5,5,5)", run_dir)
-    if opts.dtype not in ("float16", "float32"):
-        raise TritoolError(f"--dtype must be float16 or float32, got {opts.dtype!r}")
-    ds = ShardSet(data, verify=opts.verify)
-    for i in range(len(ds.manifest["shards"])):
-        if not ds.shard_path(i).exists():
-            raise TritoolError("source shard listed in the manifest is missing", ds.shard_path(i))
-    cams = resolve_cameras(ds.camera_names, opts.cams)
-    scenes = ds.scenes(None if opts.split == "all" else opts.split)
-    if not scenes:
-        raise TritoolError(f"split {opts.split!r} has no scenes", data)
-    traj = trajectory_spec(opts)  # one trajectory length for the whole export (fixed-size columns)
-    units = select_part([Unit(id=s, scenes=(s,)) for s in scenes], opts.part, "scenes")
-    out_dir = Path(out_dir)  # created (and removed again on failure if nothing finished) by writes_output_folder
-    ckpt_sha256, source_sha256 = sha256_file(ckpt), manifest_hash(Path(data))
-    fingerprint = export_fingerprint(opts, cams, traj, ckpt_sha256, source_sha256)
-    check_other_parts(out_dir, {f"tokens-{u.id}" for u in units}, fingerprint, opts.overwrite)
-    earlier = _earlier_scenes(out_dir, ds.scenes(), {u.id for u in units}, fingerprint)
+def _scene_timing(ds: ShardSet, scenes: list[str], traj: TrajectorySpec, data: Path) -> tuple[dict, dict]:
+    """(scene -> frame rate, scene -> waypoint tolerance in ns), checked before any output: the trajectory
+    needs the frames of a scene in time order."""
     rates, tolerances = {}, {}
-    for s in [u.id for u in units] + sorted(earlier):
+    for s in scenes:
         refs = sorted(ds.refs(scenes=[s]), key=lambda r: r.frame_index)
         stamps = np.array([ds.read_columns(r, ["timestamp_ns"])["timestamp_ns"] for r in refs], dtype=np.int64)
-        if (np.diff(stamps) <= 0).any():  # checked before any output: the trajectory needs a time order
+        if (np.diff(stamps) <= 0).any():
             k = int(np.flatnonzero(np.diff(stamps) <= 0)[0])
             raise TritoolError(f"scene {s!r}: frame {refs[k + 1].frame_index} at {stamps[k + 1]} ns does not follow "
                                f"frame {refs[k].frame_index} at {stamps[k]} ns (timestamps must increase)", data)
         rates[s] = frame_rate_hz(stamps)
         tolerances[s] = default_tolerance_ns(stamps) if traj.tolerance_ns is None else traj.tolerance_ns
-    finished = lambda u: _finished(out_dir, u.id, traj, fingerprint, opts.overwrite)  # noqa: E731
-    unit_opts, on_ray = opts, {}
-    if opts.engine == "ray":  # --workers actors, each loading the checkpoint once; one scene at a time
-        unit_opts = replace(opts, loader_workers=0 if opts.loader_workers is None else opts.loader_workers)
-        on_ray = dict(load=_actor_model, load_args=(str(ckpt), ckpt_sha256, torch.get_num_threads()),
-                      num_gpus=opts.gpus_per_actor)
-    with unit_runner(opts.engine, opts.ray_address, **on_ray) as runner:
-        records = runner(units, finished, _export_worker, lambda u: (data, u.id, out_dir, unit_opts, traj, fingerprint),
-                         opts.workers, progress, shared=(model, cfg),
-                         start_method="spawn")  # local: model loaded once, sent once per process
-    clear_stale_tmp(out_dir)  # a killed Ray actor's temp files (its scene was redone); no one writes here now
-    records.update(earlier)
+    return rates, tolerances
+
+
+def _manifest(opts: ExportOptions, run, model, ckpt: Path, ckpt_sha256: str, source_sha256: str, data: Path,
+              ds: ShardSet, layout: TokenLayout, cams: list[str], traj: TrajectorySpec, records: dict, rates: dict,
+              tolerances: dict) -> dict:
+    """tokens_manifest.json: this export's scenes and those earlier exports left here, in data order."""
     listed = [s for s in ds.scenes() if s in records]  # this export's scenes and the earlier ones, in data order
     shards = [s for scene in listed for s in records[scene]["shards"]]
     manifest = {
@@ -346,5 +287,51 @@ def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
         "totals": {"frames": sum(s["rows"] for s in shards), "shards": len(shards),
                    "tokens_per_frame": sum(layout.counts().values())},
     }
+    return manifest
+
+
+@writes_output_folder("out_dir", TOKENS_MANIFEST, TOKENS_FORMAT)  # checked, locked, stale temp files removed
+def export_tokens(run_dir: Path, data: Path, out_dir: Path, opts: ExportOptions,
+                  progress: Callable[[str, int, int], None] | None = None) -> dict:
+    run = load_run(run_dir, "cpu")
+    model, cfg, ckpt = run.model, run.cfg, run.path
+    layout = TokenLayout(model.grid_spec.shape, tuple(opts.patch), opts.halfplane, cfg.model.feat_dim)
+    layout.counts()  # raises a clear error now for a patch size that does not divide a plane
+    if opts.mode not in ("continuous", "discrete"):
+        raise TritoolError(f"--mode must be continuous or discrete, got {opts.mode!r}")
+    if opts.mode == "discrete" and model.fsq is None:
+        raise TritoolError("--mode discrete needs a model trained with FSQ (tritool fit --fsq-levels 8,5,5,5)", run_dir)
+    if opts.dtype not in ("float16", "float32"):
+        raise TritoolError(f"--dtype must be float16 or float32, got {opts.dtype!r}")
+    ds = ShardSet(data, verify=opts.verify)
+    for i in range(len(ds.manifest["shards"])):
+        if not ds.shard_path(i).exists():
+            raise TritoolError("source shard listed in the manifest is missing", ds.shard_path(i))
+    cams = resolve_cameras(ds.camera_names, opts.cams)
+    scenes = ds.scenes(None if opts.split == "all" else opts.split)
+    if not scenes:
+        raise TritoolError(f"split {opts.split!r} has no scenes", data)
+    traj = trajectory_spec(opts)  # one trajectory length for the whole export (fixed-size columns)
+    units = select_part([Unit(id=s, scenes=(s,)) for s in scenes], opts.part, "scenes")
+    out_dir = Path(out_dir)  # created (and removed again on failure if nothing finished) by writes_output_folder
+    ckpt_sha256, source_sha256 = sha256_file(ckpt), manifest_hash(Path(data))
+    fingerprint = export_fingerprint(opts, cams, traj, ckpt_sha256, source_sha256)
+    check_other_parts(out_dir, {f"tokens-{u.id}" for u in units}, fingerprint, opts.overwrite)
+    earlier = _earlier_scenes(out_dir, ds.scenes(), {u.id for u in units}, fingerprint)
+    rates, tolerances = _scene_timing(ds, [u.id for u in units] + sorted(earlier), traj, data)
+    finished = lambda u: _finished(out_dir, u.id, traj, fingerprint, opts.overwrite)  # noqa: E731
+    unit_opts, on_ray = opts, {}
+    if opts.engine == "ray":  # --workers actors, each loading the checkpoint once; one scene at a time
+        unit_opts = replace(opts, loader_workers=0 if opts.loader_workers is None else opts.loader_workers)
+        on_ray = dict(load=_actor_model, load_args=(str(ckpt), ckpt_sha256, torch.get_num_threads()),
+                      num_gpus=opts.gpus_per_actor)
+    with unit_runner(opts.engine, opts.ray_address, **on_ray) as runner:
+        records = runner(units, finished, _export_worker, lambda u: (data, u.id, out_dir, unit_opts, traj, fingerprint),
+                         opts.workers, progress, shared=(model, cfg),
+                         start_method="spawn")  # local: model loaded once, sent once per process
+    clear_stale_tmp(out_dir)  # a killed Ray actor's temp files (its scene was redone); no one writes here now
+    records.update(earlier)
+    manifest = _manifest(opts, run, model, ckpt, ckpt_sha256, source_sha256, data, ds, layout, cams, traj, records,
+                         rates, tolerances)
     write_json_atomic(out_dir / TOKENS_MANIFEST, manifest)
     return manifest
