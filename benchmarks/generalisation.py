@@ -241,6 +241,8 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--sizes", default="12,48,192", help="training scene counts (nested: the first N scenes)")
     ap.add_argument("--heldout", type=int, default=4, help="held-out scenes (after the largest training set)")
+    ap.add_argument("--run-sizes", default=None, help="train only these of --sizes now (e.g. one per machine); "
+                                                      "the report lists every size that has finished")
     ap.add_argument("--seed", type=int, default=10000, help="seed of the first scene")
     ap.add_argument("--frames-per-scene", type=int, default=8)
     ap.add_argument("--image-size", default=None, help="rendered size HxW of the scenes (default: the sample's)")
@@ -272,10 +274,13 @@ def main(argv=None) -> int:
     shards = None if a.report_only else prepare(a.work, a.sizes, a.heldout, a.seed, a.frames_per_scene,
                                                  a.image_size)
     rows = []
+    run_sizes = set(a.sizes) if not a.run_sizes else {int(x) for x in a.run_sizes.split(",") if x.strip()}
+    if not run_sizes <= set(a.sizes):
+        raise SystemExit(f"error: --run-sizes {sorted(run_sizes)} must be among --sizes {a.sizes}")
     for enc in encoders:
         for size in a.sizes:
             out = a.work / f"{enc}-{size}"
-            if shards is not None:
+            if shards is not None and size in run_sizes:
                 out = run_one(a.work, shards, enc, size, a)
             if (out / "capacity.json").exists():
                 cap = json.loads((out / "capacity.json").read_text())
