@@ -411,21 +411,3 @@ def test_learned_queries_start_at_zero_and_each_row_moves_only_its_own_plane_cel
     (after.xz * torch.randn(after.xz.shape, generator=torch.Generator().manual_seed(7))).sum().backward()
     grad_rows = learned.query_embed.grad.abs().sum(1).nonzero().flatten()
     assert set(grad_rows.tolist()) == set(range(Sx * Sy, Sx * Sy + Sx * Sz))  # every P_xz query, nothing else
-
-
-@pytest.mark.parametrize("first", [1, 0])
-def test_initial_sampling_offsets_by_hand(first):
-    """Head k of h looks along angle 2 pi k / h at radii first, first + 1, ... (x offset_scale); with
-    first_radius 0 the first sample of every head is the projected reference point itself."""
-    layer = PerImageDeformableAttention(in_channels=3, dim=8, heads=4, anchors=2, points=2, offset_scale=0.1,
-                                        first_radius=first)
-    bias = layer.sampling_offsets.bias.view(4, 2, 2, 2)  # (heads, anchors, points, xy)
-    for k, (cx, cy) in enumerate([(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)]):
-        for anchor in range(2):
-            for p in range(2):
-                torch.testing.assert_close(bias[k, anchor, p], torch.tensor([cx, cy]) * (first + p), atol=1e-6, rtol=0)
-    query = torch.randn(1, 5, 8)
-    offsets = layer.sampling_offsets(query).view(1, 5, 4, 2, 2, 2) * layer.offset_scale
-    assert (offsets[..., 0, :].abs().max() == 0) == (first == 0)  # zero weights at the start: the bias alone
-    lift = TriplaneLifting(_cfg(offset_first_radius=first), GRID, in_channels=5, feat_dim=12)
-    assert all(s.per_image.first_radius == first for s in lift.sets)

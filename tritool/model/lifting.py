@@ -169,14 +169,12 @@ class PerImageDeformableAttention(nn.Module):
     so one prediction serves all cameras.
     """
 
-    def __init__(self, in_channels: int, dim: int, heads: int, anchors: int, points: int, offset_scale: float,
-                 first_radius: int = 1):
+    def __init__(self, in_channels: int, dim: int, heads: int, anchors: int, points: int, offset_scale: float):
         super().__init__()
         if dim % heads:
             raise ValueError(f"lifting dim {dim} is not divisible by heads {heads}")
         self.dim, self.heads, self.anchors, self.points = dim, heads, anchors, points
         self.offset_scale = offset_scale
-        self.first_radius = first_radius
         self.value_proj = nn.Conv2d(in_channels, dim, 1)
         self.sampling_offsets = nn.Linear(dim, heads * anchors * points * 2)
         self.attention_weights = nn.Linear(dim, heads * anchors * points)
@@ -184,13 +182,11 @@ class PerImageDeformableAttention(nn.Module):
 
     def _reset(self):
         # Deformable-DETR start: no dependence on the query, each head looks in its own direction at
-        # radii first_radius..first_radius + points - 1 (x offset_scale), and uniform weights over the visible
-        # samples. Deformable DETR starts at radius 1; radius 0 puts each head's first sample on the projected
-        # reference point itself, where a thin structure (a lane line) is, instead of only around it.
+        # radii 1..points (x offset_scale), and uniform weights over the visible samples.
         nn.init.zeros_(self.sampling_offsets.weight)
         theta = torch.arange(self.heads, dtype=torch.float64) * (2 * math.pi / self.heads)
         dirs = torch.stack([theta.cos(), theta.sin()], -1)  # (h, 2)
-        radii = torch.arange(self.first_radius, self.first_radius + self.points, dtype=torch.float64)
+        radii = torch.arange(1, self.points + 1, dtype=torch.float64)
         bias = dirs[:, None, None, :] * radii[None, None, :, None]  # (h, 1, P, 2)
         bias = bias.expand(self.heads, self.anchors, self.points, 2)
         with torch.no_grad():
@@ -271,10 +267,9 @@ class LiftingSet(nn.Module):
     """One set: per-image + cross-image attention, residual + LayerNorm, FFN + residual + LayerNorm."""
 
     def __init__(self, in_channels: int, dim: int, heads: int, anchors: int, points: int, ffn_dim: int,
-                 offset_scale: float, first_radius: int = 1):
+                 offset_scale: float):
         super().__init__()
-        self.per_image = PerImageDeformableAttention(in_channels, dim, heads, anchors, points, offset_scale,
-                                                     first_radius)
+        self.per_image = PerImageDeformableAttention(in_channels, dim, heads, anchors, points, offset_scale)
         self.cross_image = CrossImageAttention(dim, heads)
         self.norm1 = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.GELU(), nn.Linear(ffn_dim, dim))
@@ -379,8 +374,7 @@ class TriplaneLifting(nn.Module):
         # every cell the same smooth function of its location to start from. Zero at the start.
         self.query_embed = nn.Parameter(torch.zeros(self.num_queries, dim)) if cfg.learned_queries else None
         self.sets = nn.ModuleList(
-            LiftingSet(in_channels, dim, cfg.heads, anchors, offsets, cfg.ffn_dim, cfg.offset_scale,
-                       cfg.offset_first_radius)
+            LiftingSet(in_channels, dim, cfg.heads, anchors, offsets, cfg.ffn_dim, cfg.offset_scale)
             for _ in range(cfg.sets)
         )
         self.out_proj = nn.Linear(dim, feat_dim) if dim != feat_dim else nn.Identity()

@@ -85,9 +85,6 @@ class LiftingConfig:
     ffn_dim: int = 64
     pe_freqs: int = 6  # sinusoidal frequencies per axis (pi * 2^k); 2^pe_freqs >= cells per axis
     offset_scale: float = 0.05  # sampling offsets unit, in normalised image coordinates
-    # initial sampling radius of each head's first offset, in offset_scale units (the others follow at +1):
-    # 1 as in Deformable DETR; 0 samples the projected reference point itself from the start
-    offset_first_radius: int = 1
     # a learned embedding per query (TPVFormer's learnable TPV queries), added to the positional query (SPEC §3
     # has position only: a departure, on in cpu-real only);
     # starts at zero, so a fresh model computes what it does without one. queries x dim parameters: pillar
