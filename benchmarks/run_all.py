@@ -18,6 +18,8 @@ Each benchmark runs in its own process (clean peak-memory numbers) and states it
   budget_replan fit's time budget on simulated step times (slow-downs, spikes): finished inside? vs one fixed plan
   fit_busy     cpu-small fit steps/s quiet and beside a spinning process, one thread per core (before issue 22)
                vs fit's default choice now; full runs only (four fit processes: 20-55 s even at --quick size)
+  encoder_cost cpu-small fit seconds per step with the pretrained trunks (AlexNet, VGG16; frozen: uncached and
+               cached) vs SmallCNN in the same run; full runs only
   physical_ai_av  PhysicalAI-AV ingest (7 cameras, 1920x1080 H.264, JPEG q95) vs PyAV decoding the same MP4s
   lidar_depth  a LiDAR depth label per camera (real DGP / nuScenes sweeps, real sizes) vs decoding its JPEG
 """
@@ -51,6 +53,7 @@ BENCHES = {
     "policy": (["policy.py"], ["--quick"]),
     "budget_replan": (["budget_replan.py"], ["--quick"]),
     "fit_busy": (["fit_busy.py"], None),  # None: not part of --quick (the suite runs --quick)
+    "encoder_cost": (["encoder_cost.py"], None),
     "physical_ai_av": (["physical_ai_av_ingest.py"], ["--quick"]),
     "lidar_depth": (["lidar_depth.py"], ["--repeats", "1"]),
 }
