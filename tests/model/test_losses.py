@@ -22,18 +22,7 @@ def test_l1_part_exact():
     total, parts = loss(pred, target)
     assert parts["l1"].item() == pytest.approx(2.1 / 6)
     assert total.item() == pytest.approx(0.5 * 2.1 / 6)
-    assert parts["lpips"].item() == 0.0 and parts["depth"].item() == 0.0 and parts["mse"].item() == 0.0
-
-
-def test_mse_part_exact():
-    loss = ReconstructionLoss(lambda_lpips=0.0, lambda_l1=0.0, lambda_mse=2.0)
-    pred = torch.zeros(1, 2, 3)
-    target = torch.tensor([[[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]]])
-    total, parts = loss(pred, target)
-    assert parts["mse"].item() == pytest.approx(0.91 / 6) and parts["l1"].item() == 0.0
-    assert total.item() == pytest.approx(2.0 * 0.91 / 6)
-    both = ReconstructionLoss(lambda_lpips=0.0, lambda_l1=0.5, lambda_mse=1.0)(pred, target)[0]
-    assert both.item() == pytest.approx(0.5 * 2.1 / 6 + 0.91 / 6)
+    assert parts["lpips"].item() == 0.0 and parts["depth"].item() == 0.0
 
 
 def test_depth_term_ignores_unlabelled_pixels():

@@ -130,7 +130,7 @@ def autodecode(frames: list[dict], cfg: FitConfig, ad: AutodecodeConfig,
         {"params": list(planes.parameters()), "lr": ad.lr_planes, "weight_decay": 0.0, "base": ad.lr_planes},
     ])
     loss_fn = ReconstructionLoss(lambda_lpips=tc.lambda_lpips if tc.lpips_patches else 0.0,
-                                 lambda_l1=tc.lambda_l1, lambda_depth=0.0, lambda_mse=tc.lambda_mse)
+                                 lambda_l1=tc.lambda_l1, lambda_depth=0.0)
     images = torch.stack([f["images"] for f in frames])
     Ks = torch.stack([f["K"] for f in frames])
     Ts = torch.stack([f["T_ego_cam"] for f in frames])

@@ -21,7 +21,6 @@ class TrainConfig:
     patch_stride: int = 1
     lambda_lpips: float = 0.5  # paper §4: lambda_LPIPS = lambda_1 = 0.5
     lambda_l1: float = 0.5
-    lambda_mse: float = 0.0  # squared error of the same rays (PSNR's own error); 0: L1 only, as the paper
     lambda_depth: float = 0.0  # > 0 uses depth labels when the shards carry them (appendix B)
     lr: float = 3e-3
     weight_decay: float = 1e-4

@@ -350,8 +350,7 @@ def _set_up(f: _Fit, on_event) -> None:
         f.net = torch.nn.parallel.DistributedDataParallel(f.model, device_ids=[d.local_rank] if f.dev.type == "cuda"
                                                           else None)
     f.loss_fn = ReconstructionLoss(lambda_lpips=tc.lambda_lpips if tc.lpips_patches else 0.0,
-                                   lambda_l1=tc.lambda_l1, lambda_depth=tc.lambda_depth,
-                                   lambda_mse=tc.lambda_mse).to(f.dev)
+                                   lambda_l1=tc.lambda_l1, lambda_depth=tc.lambda_depth).to(f.dev)
     if d.is_main:
         f.run_dir.mkdir(parents=True, exist_ok=True)
         _write_config(f.run_dir, cfg, f.run, f.budget)

@@ -21,11 +21,6 @@ def l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().mean()
 
 
-def mse_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean (pred - target)^2 over all elements (PSNR's own error)."""
-    return (pred - target).square().mean()
-
-
 def masked_depth_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean |pred - target| where target > 0; exactly 0 (still differentiable) where nothing is labelled."""
     mask = target > 0
@@ -37,16 +32,15 @@ class ReconstructionLoss(nn.Module):
     """forward(pred_rgb (B, R, 3), target_rgb (B, R, 3), pred_patches (N, 3, P, P) | None, target_patches,
     pred_depth (B, R) | None, target_depth (B, R) | None) -> (total, parts).
 
-    parts: {"l1", "mse", "lpips", "depth", "total"} as detached tensors (terms with weight 0 or no inputs are 0).
+    parts: {"l1", "lpips", "depth", "total"} as detached tensors (terms with weight 0 or no inputs are 0).
     `lpips_random_trunk=True` builds LPIPS without the AlexNet weights (smoke tests only: meaningless values).
     """
 
     def __init__(self, lambda_lpips: float = 0.5, lambda_l1: float = 0.5, lambda_depth: float = 0.0,
-                 lpips_net: str = "alex", lpips_random_trunk: bool = False, lpips_sdist=None, lambda_mse: float = 0.0):
+                 lpips_net: str = "alex", lpips_random_trunk: bool = False, lpips_sdist=None):
         super().__init__()
         self.lambda_lpips = lambda_lpips
         self.lambda_l1 = lambda_l1
-        self.lambda_mse = lambda_mse
         self.lambda_depth = lambda_depth
         self.lpips_net = lpips_net
         self._lpips_args = dict(net=lpips_net, sdist=lpips_sdist, random_trunk=lpips_random_trunk)
@@ -75,14 +69,12 @@ class ReconstructionLoss(nn.Module):
                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         zero = pred_rgb.new_zeros(())
         l1 = l1_loss(pred_rgb, target_rgb) if self.lambda_l1 > 0 else zero
-        mse = mse_loss(pred_rgb, target_rgb) if self.lambda_mse > 0 else zero
         lp = zero
         if self.lambda_lpips > 0 and pred_patches is not None:
             lp = self.lpips(pred_patches, target_patches)
         depth = zero
         if self.lambda_depth > 0 and pred_depth is not None and target_depth is not None:
             depth = masked_depth_l1(pred_depth, target_depth)
-        total = self.lambda_l1 * l1 + self.lambda_mse * mse + self.lambda_lpips * lp + self.lambda_depth * depth
-        parts = {"l1": l1.detach(), "mse": mse.detach(), "lpips": lp.detach(), "depth": depth.detach(),
-                 "total": total.detach()}
+        total = self.lambda_l1 * l1 + self.lambda_lpips * lp + self.lambda_depth * depth
+        parts = {"l1": l1.detach(), "lpips": lp.detach(), "depth": depth.detach(), "total": total.detach()}
         return total, parts
